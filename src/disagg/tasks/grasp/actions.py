@@ -1,0 +1,153 @@
+"""The two action spaces.
+
+(a) `joint`: 23 relative joint-position targets, as Isaac Lab's Dexsuite (target = default + scale * a).
+(b) `palm`: DextrAH's 11-D space, an absolute palm pose (3 position + 3 Euler angles, each action in
+    [-1, 1] mapped into a box) plus 5 hand synergies mapped to the 16 finger targets by `SYNERGIES`.
+    The palm pose becomes arm joint targets by damped least-squares IK (mjlab's `DifferentialIKAction`,
+    with joint-limit rows and a posture term), after the commanded palm height is raised to keep
+    `table_clearance` above the table.
+Both clamp their targets to the (soft) joint limits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from mjlab.envs.mdp.actions import JointPositionActionCfg
+from mjlab.envs.mdp.actions.differential_ik import DifferentialIKAction, DifferentialIKActionCfg
+from mjlab.utils.lab_api.math import quat_from_euler_xyz, quat_mul
+
+from disagg.tasks.grasp.robot import ARM_JOINTS, HAND_JOINTS, PALM_BODY
+
+# Columns follow HAND_JOINTS: ff j0..j3, mf j0..j3, rf j0..j3, th j0..j3 (j0: spread / thumb rotation,
+# j1..j3: proximal, medial, distal flexion). Each row is one synergy's unit direction, in radians of
+# joint motion per unit of synergy activation, added to the open-hand posture `SYNERGY_ORIGIN`.
+SYNERGY_NAMES = ("power_curl", "thumb_opposition", "spread", "pinch", "thumb_rotation")
+SYNERGIES = np.array([
+  # ff0   ff1   ff2   ff3   mf0   mf1   mf2   mf3   rf0   rf1   rf2   rf3   th0   th1   th2   th3
+  [0.00, 0.80, 0.80, 0.70, 0.00, 0.80, 0.80, 0.70, 0.00, 0.80, 0.80, 0.70, 0.00, 0.00, 0.40, 0.40],  # power curl
+  [0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.45, 0.50, 0.60, 0.50],  # thumb opposition
+  [0.30, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, -0.30, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00],  # spread
+  [0.00, 0.60, 0.50, 0.30, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.30, 0.30, 0.50, 0.40],  # pinch
+  [0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.55, 0.00, 0.00],  # thumb rotation
+], dtype=np.float32)
+"""5x16 synergy matrix: finger targets = SYNERGY_ORIGIN + activations @ SYNERGIES."""
+SYNERGY_ORIGIN = np.array([0.0, 0.2, 0.2, 0.2] * 3 + [0.8, 0.5, 0.2, 0.2], dtype=np.float32)
+"""Finger targets at zero activation: a slightly open hand."""
+
+
+@dataclass
+class JointActionCfg:
+  """Relative joint-position targets (23-D)."""
+
+  arm_scale: float = 0.1
+  """Target offset per unit action for arm joints [rad]."""
+  finger_scale: float = 0.2
+  """Target offset per unit action for finger joints [rad]."""
+
+
+@dataclass
+class PalmActionCfg:
+  """DextrAH's absolute palm pose plus hand synergies (11-D)."""
+
+  pos_lo: tuple[float, float, float] = (0.25, -0.35, 0.28)
+  """Lower corner of the commanded palm position box, env frame [m]."""
+  pos_hi: tuple[float, float, float] = (0.75, 0.35, 0.80)
+  """Upper corner of the commanded palm position box, env frame [m]."""
+  euler_lo: tuple[float, float, float] = (-0.6, -0.6, -1.6)
+  """Lower bounds of palm roll, pitch, yaw about the nominal palm-down orientation [rad]."""
+  euler_hi: tuple[float, float, float] = (0.6, 0.6, 1.6)
+  """Upper bounds of palm roll, pitch, yaw about the nominal palm-down orientation [rad]."""
+  nominal_quat: tuple[float, float, float, float] = (0.0, 0.7071068, 0.0, -0.7071068)
+  """Palm orientation (w, x, y, z) at zero Euler action: palm facing down, fingers toward the robot."""
+  table_clearance: float = 0.03
+  """Lowest commanded palm height above the table top [m]."""
+  synergy_scale: float = 1.0
+  """Synergy activation per unit action."""
+  damping: float = 0.05
+  """DLS damping (lambda)."""
+  max_dq: float = 0.2
+  """Largest arm joint step per IK solve [rad]."""
+  orientation_weight: float = 0.5
+  """Weight of the orientation residual against the position residual."""
+  joint_limit_weight: float = 1.0
+  """Weight of the joint-limit rows."""
+  posture_weight: float = 0.02
+  """Weight pulling the redundant arm toward its home posture."""
+
+
+def joint_action_term(cfg: JointActionCfg) -> JointPositionActionCfg:
+  scale = {joint: cfg.arm_scale for joint in ARM_JOINTS}
+  scale.update({joint: cfg.finger_scale for joint in HAND_JOINTS})
+  return JointPositionActionCfg(entity_name="robot", actuator_names=(*ARM_JOINTS, *HAND_JOINTS),
+                                preserve_order=True, scale=scale, use_default_offset=True)
+
+
+@dataclass(kw_only=True)
+class PalmSynergyActionCfg(DifferentialIKActionCfg):
+  """mjlab action-term config of the palm-pose + synergy space."""
+
+  palm: PalmActionCfg = field(default_factory=PalmActionCfg)
+  table_top: float = 0.25
+  """Table top height in the env frame [m] (for the clearance constraint)."""
+
+  def build(self, env) -> PalmSynergyAction:
+    return PalmSynergyAction(self, env)
+
+
+class PalmSynergyAction(DifferentialIKAction):
+  """11-D actions -> arm targets by IK toward the commanded palm pose, finger targets by synergies."""
+
+  cfg: PalmSynergyActionCfg
+
+  def __init__(self, cfg: PalmSynergyActionCfg, env) -> None:
+    super().__init__(cfg, env)
+    palm, dev = cfg.palm, self.device
+    self._action_dim = 6 + len(SYNERGY_NAMES)
+    self._raw_actions = torch.zeros(self.num_envs, self._action_dim, device=dev)
+    self._pos_lo = torch.tensor(palm.pos_lo, device=dev)
+    self._pos_hi = torch.tensor(palm.pos_hi, device=dev)
+    self._euler_lo = torch.tensor(palm.euler_lo, device=dev)
+    self._euler_hi = torch.tensor(palm.euler_hi, device=dev)
+    self._nominal = torch.tensor(palm.nominal_quat, device=dev).expand(self.num_envs, 4)
+    self._synergies = torch.from_numpy(SYNERGIES).to(dev) * palm.synergy_scale
+    self._finger_origin = torch.from_numpy(SYNERGY_ORIGIN).to(dev)
+    finger_ids, _ = self._entity.find_joints(HAND_JOINTS, preserve_order=True)
+    self._finger_ids = torch.tensor(finger_ids, device=dev, dtype=torch.long)
+    limits = self._entity.data.soft_joint_pos_limits[:, self._finger_ids]
+    self._finger_lo, self._finger_hi = limits[..., 0], limits[..., 1]
+    self._finger_targets = torch.zeros(self.num_envs, len(finger_ids), device=dev)
+    self._min_z = cfg.table_top + palm.table_clearance
+
+  def _box(self, a: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    return lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo)
+
+  def process_actions(self, actions: torch.Tensor) -> None:
+    self._raw_actions[:] = actions
+    pos = self._box(actions[:, 0:3], self._pos_lo, self._pos_hi)
+    pos[:, 2].clamp_(min=self._min_z)
+    self._desired_pos[:] = pos + self._env.scene.env_origins
+    euler = self._box(actions[:, 3:6], self._euler_lo, self._euler_hi)
+    delta = quat_from_euler_xyz(euler[:, 0], euler[:, 1], euler[:, 2])
+    self._desired_quat[:] = quat_mul(self._nominal, delta)
+    fingers = self._finger_origin + actions[:, 6:] @ self._synergies
+    self._finger_targets[:] = torch.clamp(fingers, self._finger_lo, self._finger_hi)
+
+  def apply_actions(self) -> None:
+    dq = self.compute_dq()
+    q = self._entity.data.joint_pos[:, self._joint_ids]
+    limits = self._entity.data.soft_joint_pos_limits[:, self._joint_ids]
+    target = torch.clamp(q + dq, limits[..., 0], limits[..., 1])
+    self._entity.set_joint_position_target(target, joint_ids=self._joint_ids)
+    self._entity.set_joint_position_target(self._finger_targets, joint_ids=self._finger_ids)
+
+
+def palm_action_term(cfg: PalmActionCfg, table_top: float) -> PalmSynergyActionCfg:
+  return PalmSynergyActionCfg(
+    entity_name="robot", actuator_names=ARM_JOINTS, frame_type="body", frame_name=PALM_BODY,
+    use_relative_mode=False, damping=cfg.damping, max_dq=cfg.max_dq,
+    orientation_weight=cfg.orientation_weight, joint_limit_weight=cfg.joint_limit_weight,
+    posture_weight=cfg.posture_weight, palm=cfg, table_top=table_top,
+  )

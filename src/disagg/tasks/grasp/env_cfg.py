@@ -1,0 +1,228 @@
+"""The grasp-and-lift task configuration: scene, observation groups, rewards, terminations, events.
+
+`GraspTaskCfg` holds every task knob (typed, with defaults); `make_env_cfg` turns it into the mjlab
+`ManagerBasedRlEnvCfg` that `GraspEnv` runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import mujoco
+from mjlab.entity import EntityCfg
+from mjlab.envs import ManagerBasedRlEnvCfg
+from mjlab.managers import ObservationGroupCfg, ObservationTermCfg
+from mjlab.managers.reward_manager import RewardTermCfg
+from mjlab.managers.termination_manager import TerminationTermCfg
+from mjlab.envs import mdp as mjlab_mdp
+from mjlab.scene import SceneCfg
+from mjlab.sensor import ContactMatch, ContactSensorCfg
+from mjlab.sim import MujocoCfg, SimulationCfg
+from mjlab.utils.noise import UniformNoiseCfg
+
+from disagg.tasks.grasp import mdp
+from disagg.tasks.grasp.actions import JointActionCfg, PalmActionCfg, joint_action_term, palm_action_term
+from disagg.tasks.grasp.cameras import (
+  DEPTH_CAMERA, STEREO_CAMERAS, CameraCfg, add_cameras, camera_sensor_cfgs)
+from disagg.tasks.grasp.objects import ObjectsCfg, load_objects, objects_entity_cfg
+from disagg.tasks.grasp.randomization import RandomizationCfg, nominal, randomization_events
+from disagg.tasks.grasp.robot import FINGERTIP_BODIES, RobotCfg, kuka_allegro_cfg
+
+TaskKind = Literal["state", "depth", "stereo_rgb"]
+SCENE_ENTITY = "table"
+"""Entity holding the floor, the table and the cameras."""
+FINGERTIP_SENSOR = "fingertip_contact"
+
+
+@dataclass
+class TableCfg:
+  """The fixed table, the goal and the workspace, in each env's frame."""
+
+  center: tuple[float, float] = (0.5, 0.0)
+  """Table-top centre (x, y) [m]."""
+  size: tuple[float, float] = (0.6, 0.9)
+  """Table-top extent (x, y) [m]."""
+  top: float = 0.25
+  """Table-top height [m]."""
+  drop_height: float = 0.1
+  """Height above the table top at which the object is dropped [m]."""
+  goal: tuple[float, float, float] = (0.5, 0.0, 0.75)
+  """The fixed lift goal, 0.5 m above the table top [m]."""
+  workspace_lo: tuple[float, float, float] = (0.15, -0.5, 0.2)
+  """Lower corner of the box the object must stay in [m] (below the top: it fell off)."""
+  workspace_hi: tuple[float, float, float] = (0.85, 0.5, 1.2)
+  """Upper corner of the box the object must stay in [m]."""
+
+
+@dataclass
+class RewardsCfg:
+  """DextrAH-G reward terms; each weight is multiplied by `scale`."""
+
+  reach_weight: float = 1.0
+  """Weight of exp(-reach_scale * d_hand), d_hand the largest palm/fingertip distance to the object."""
+  reach_scale: float = 10.0
+  goal_weight: float = 5.0
+  """Weight of exp(-goal_scale * d_goal)."""
+  goal_scale: float = 15.0
+  lift_weight: float = 2.0
+  """Weight of exp(-lift_scale * |z_goal - z_obj|)."""
+  lift_scale: float = 8.5
+  finger_curl_weight: float = -0.01
+  """Weight of the squared finger deviation from the open hand."""
+  action_weight: float = -0.001
+  """Weight of the squared action norm."""
+  scale: float = 1.0
+  """Overall reward scale."""
+  success_threshold: float = 0.1
+  """Success: the object within this distance of the goal [m]."""
+
+
+@dataclass
+class GraspTaskCfg:
+  """Every knob of the Kuka-Allegro grasp-and-lift task."""
+
+  kind: TaskKind = "depth"
+  """Which sensors the policy gets: 'state', 'depth' or 'stereo_rgb'."""
+  action: Literal["joint", "palm"] = "palm"
+  """'joint': 23-D relative joint targets; 'palm': DextrAH's 11-D palm pose + synergies."""
+  physics_dt: float = 1.0 / 120.0
+  """Physics time step [s]."""
+  decimation: int = 2
+  """Physics steps per policy step (60 Hz policy)."""
+  episode_length_s: float = 10.0
+  """Episode length [s]."""
+  robot: RobotCfg = field(default_factory=RobotCfg)
+  table: TableCfg = field(default_factory=TableCfg)
+  objects: ObjectsCfg = field(default_factory=ObjectsCfg)
+  camera: CameraCfg = field(default_factory=CameraCfg)
+  rewards: RewardsCfg = field(default_factory=RewardsCfg)
+  randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
+  joint_action: JointActionCfg = field(default_factory=JointActionCfg)
+  palm_action: PalmActionCfg = field(default_factory=PalmActionCfg)
+  nconmax: int = 64
+  """Contacts per world the solver allocates."""
+  njmax: int = 400
+  """Constraint rows per world the solver allocates."""
+
+  def __post_init__(self) -> None:
+    if self.decimation < 1:
+      raise ValueError(f"--decimation {self.decimation}: must be >= 1")
+    if self.physics_dt <= 0:
+      raise ValueError(f"--physics-dt {self.physics_dt}: must be > 0")
+
+
+def scene_spec(task: GraspTaskCfg) -> mujoco.MjSpec:
+  """Floor, table and the task's cameras."""
+  t = task.table
+  spec = mujoco.MjSpec()
+  spec.worldbody.add_light(name="key", pos=(0.5, 0.0, 2.0), dir=(0.0, 0.0, -1.0),
+                          type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+  spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=(3.0, 3.0, 0.05),
+                          rgba=(0.35, 0.35, 0.4, 1.0))
+  half = (t.size[0] / 2, t.size[1] / 2, t.top / 2)
+  spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
+                          pos=(t.center[0], t.center[1], t.top / 2), rgba=(0.55, 0.45, 0.35, 1.0))
+  if task.kind != "state":
+    add_cameras(spec, task.camera, task.kind)
+  return spec
+
+
+def _observations(task: GraspTaskCfg, num_objects: int, sizes: tuple[float, ...], noise: bool) -> dict:
+  goal = task.table.goal
+  ranges = task.randomization.initial if noise else nominal()
+
+  def uniform(width: float):
+    return UniformNoiseCfg(n_min=-width, n_max=width) if width > 0 else None
+
+  proprio = {
+    "joint_pos": ObservationTermCfg(func=mdp.joint_pos, noise=uniform(ranges.joint_pos_noise)),
+    "joint_vel": ObservationTermCfg(func=mdp.joint_vel, noise=uniform(ranges.joint_vel_noise)),
+    "hand_points": ObservationTermCfg(func=mdp.hand_points_flat),
+    "last_action": ObservationTermCfg(func=mjlab_mdp.last_action),
+    "goal": ObservationTermCfg(func=mdp.goal_pos, params={"goal": goal}),
+  }
+  privileged = {
+    "object_pose_vel": ObservationTermCfg(func=mdp.object_pose_vel),
+    "object_identity": ObservationTermCfg(func=mdp.object_identity,
+                                          params={"num_objects": num_objects, "sizes": sizes}),
+    "fingertip_forces": ObservationTermCfg(func=mdp.fingertip_forces, params={"sensor_name": FINGERTIP_SENSOR}),
+    "joint_torques": ObservationTermCfg(func=mdp.joint_torques),
+  }
+  groups = {
+    "proprio": ObservationGroupCfg(proprio, enable_corruption=noise),
+    "privileged": ObservationGroupCfg(privileged, enable_corruption=False),
+  }
+  cam = task.camera
+  if task.kind == "depth":
+    term = ObservationTermCfg(func=mdp.depth_mm, params={"sensor_name": DEPTH_CAMERA, "near": cam.near,
+                                                         "far": cam.far, "noise": cam.noise})
+    groups["depth"] = ObservationGroupCfg({"depth": term}, concatenate_terms=False, nan_policy="disabled")
+  elif task.kind == "stereo_rgb":
+    term = ObservationTermCfg(func=mdp.stereo_rgb, params={"sensor_names": STEREO_CAMERAS})
+    groups["stereo_rgb"] = ObservationGroupCfg({"stereo_rgb": term}, concatenate_terms=False,
+                                               nan_policy="disabled")
+  return groups
+
+
+def _rewards(task: GraspTaskCfg) -> dict[str, RewardTermCfg]:
+  r, goal = task.rewards, task.table.goal
+  return {
+    "reach": RewardTermCfg(func=mdp.reach, weight=r.scale * r.reach_weight, params={"scale": r.reach_scale}),
+    "object_to_goal": RewardTermCfg(func=mdp.object_to_goal, weight=r.scale * r.goal_weight,
+                                    params={"goal": goal, "scale": r.goal_scale}),
+    "lift": RewardTermCfg(func=mdp.lift, weight=r.scale * r.lift_weight, params={"goal": goal, "scale": r.lift_scale}),
+    "finger_curl": RewardTermCfg(func=mdp.finger_curl, weight=r.scale * r.finger_curl_weight),
+    "action": RewardTermCfg(func=mdp.action_l2, weight=r.scale * r.action_weight),
+  }
+
+
+def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False) -> ManagerBasedRlEnvCfg:
+  """The mjlab env config of `task` with `num_envs` worlds (play: no randomization, endless episodes)."""
+  if num_envs < 1:
+    raise ValueError(f"--num-envs {num_envs}: must be >= 1")
+  objects = load_objects(task.objects)
+  sizes = tuple(obj.size for obj in objects)
+  randomize = task.randomization.enabled and not play
+  ranges = task.randomization.initial if randomize else nominal()
+  t = task.table
+  spawn = (t.center[0], t.center[1], t.top + t.drop_height)
+  camera_names = () if task.kind == "state" else tuple(
+    (DEPTH_CAMERA,) if task.kind == "depth" else STEREO_CAMERAS)
+  jitter = (task.camera.pos_jitter, math.radians(task.camera.rot_jitter_deg)) if randomize else (0.0, 0.0)
+  events = randomization_events(ranges, task.randomization, spawn, jitter, camera_names, SCENE_ENTITY)
+  fingertips = ContactSensorCfg(
+    name=FINGERTIP_SENSOR,
+    primary=ContactMatch(mode="body", pattern=FINGERTIP_BODIES, entity="robot"),
+    fields=("found", "force"), reduce="netforce")
+  sensors = (fingertips,)
+  if task.kind != "state":
+    sensors += camera_sensor_cfgs(task.camera, task.kind, SCENE_ENTITY)
+  action = (joint_action_term(task.joint_action) if task.action == "joint"
+            else palm_action_term(task.palm_action, t.top))
+  return ManagerBasedRlEnvCfg(
+    scene=SceneCfg(
+      num_envs=num_envs,
+      env_spacing=0.0,
+      entities={
+        SCENE_ENTITY: EntityCfg(spec_fn=lambda: scene_spec(task)),
+        "robot": kuka_allegro_cfg(task.robot),
+        "object": objects_entity_cfg(objects, task.objects.density),
+      },
+      sensors=sensors,
+    ),
+    observations=_observations(task, len(objects), sizes, noise=randomize),
+    actions={"arm_hand": action},
+    events=events,
+    rewards=_rewards(task),
+    terminations={
+      "time_out": TerminationTermCfg(func=mjlab_mdp.time_out, time_out=True),
+      "object_out": TerminationTermCfg(func=mdp.object_out_of_workspace,
+                                       params={"lo": t.workspace_lo, "hi": t.workspace_hi}),
+    },
+    sim=SimulationCfg(nconmax=task.nconmax, njmax=task.njmax,
+                      mujoco=MujocoCfg(timestep=task.physics_dt, cone="elliptic", impratio=10.0)),
+    decimation=task.decimation,
+    episode_length_s=1e9 if play else task.episode_length_s,
+  )
