@@ -21,6 +21,8 @@ DEPTH_CAMERA = "depth_cam"
 """Sensor name of the depth camera."""
 STEREO_CAMERAS = ("left_cam", "right_cam")
 """Sensor names of the stereo pair, left then right."""
+VIEWER_CAMERA = "viewer_cam"
+"""Sensor name of the unobserved RGB camera used for videos."""
 RENDER_GROUPS = (0, 1, 2)
 """Geom groups the cameras see: scene and object (0), robot visuals (2); collision shapes (3) stay hidden."""
 
@@ -121,12 +123,12 @@ def _quat_from_matrix(rot: np.ndarray) -> tuple[float, float, float, float]:
 
 
 def camera_poses(cfg: CameraCfg, kind: str) -> dict[str, tuple[tuple[float, ...], tuple[float, ...]]]:
-  """Camera name -> (position, quaternion w-x-y-z) for a task kind: 'depth' (one) or 'stereo_rgb' (two)."""
+  """Camera name -> (position, quaternion w-x-y-z) for 'depth' or 'viewer' (one camera), 'stereo_rgb' (two)."""
   pos = np.asarray(cfg.pos, dtype=float)
   rot = look_at_frame(pos, np.asarray(cfg.look_at, dtype=float))
   quat = _quat_from_matrix(rot)
-  if kind == "depth":
-    return {DEPTH_CAMERA: (tuple(pos), quat)}
+  if kind in ("depth", "viewer"):
+    return {DEPTH_CAMERA if kind == "depth" else VIEWER_CAMERA: (tuple(pos), quat)}
   offsets = (-cfg.stereo_baseline / 2, cfg.stereo_baseline / 2)
   return {name: (tuple(pos + offset * rot[:, 0]), quat) for name, offset in zip(STEREO_CAMERAS, offsets)}
 

@@ -101,6 +101,8 @@ class GraspTaskCfg:
   randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
   joint_action: JointActionCfg = field(default_factory=JointActionCfg)
   palm_action: PalmActionCfg = field(default_factory=PalmActionCfg)
+  viewer_camera: bool = False
+  """Add an RGB camera that no policy observes, for videos of tasks without cameras."""
   nconmax: int = 64
   """Contacts per world the solver allocates."""
   njmax: int = 400
@@ -126,6 +128,8 @@ def scene_spec(task: GraspTaskCfg) -> mujoco.MjSpec:
                           pos=(t.center[0], t.center[1], t.top / 2), rgba=(0.55, 0.45, 0.35, 1.0))
   if task.kind != "state":
     add_cameras(spec, task.camera, task.kind)
+  if task.viewer_camera:
+    add_cameras(spec, task.camera, "viewer")
   return spec
 
 
@@ -199,6 +203,8 @@ def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False) -> Manag
   sensors = (fingertips,)
   if task.kind != "state":
     sensors += camera_sensor_cfgs(task.camera, task.kind, SCENE_ENTITY)
+  if task.viewer_camera:
+    sensors += camera_sensor_cfgs(task.camera, "viewer", SCENE_ENTITY)
   action = (joint_action_term(task.joint_action) if task.action == "joint"
             else palm_action_term(task.palm_action, t.top))
   return ManagerBasedRlEnvCfg(

@@ -44,7 +44,7 @@ class RobotCfg:
   """Finger joint Kd [Nms/rad]."""
   finger_effort_limit: float = 0.5
   """Finger actuator torque limit [Nm]."""
-  home_arm_pos: tuple[float, ...] = (0.0, 0.35, 0.0, -1.75, 0.0, 1.05, 0.0)
+  home_arm_pos: tuple[float, ...] = (0.0, 0.265, 0.0, -1.533, 0.0, 1.343, 0.0)
   """Home arm joint angles [rad]: the palm above the table centre, facing down."""
   home_finger_pos: float = 0.1
   """Home angle of every finger joint but the thumb base [rad] (slightly open hand)."""
@@ -54,6 +54,8 @@ class RobotCfg:
   """Position of the arm base in each env's frame [m]."""
   soft_joint_pos_limit_factor: float = 0.95
   """Fraction of each joint range that actions and IK may use."""
+  gravity_compensation: bool = True
+  """Cancel gravity on the robot's links, as the KUKA and Allegro controllers do on the real robot."""
 
   def __post_init__(self) -> None:
     for name, values in (("arm_stiffness", self.arm_stiffness), ("arm_damping", self.arm_damping),
@@ -68,11 +70,14 @@ def _strip(spec: mujoco.MjSpec) -> mujoco.MjSpec:
   return spec
 
 
-def kuka_allegro_spec() -> mujoco.MjSpec:
+def kuka_allegro_spec(gravity_compensation: bool = True) -> mujoco.MjSpec:
   """The arm with the hand attached at `attachment_site`, without actuators or keyframes."""
   arm = _strip(mujoco_menagerie.get("kuka_iiwa_14").spec("iiwa14"))
   hand = _strip(mujoco_menagerie.get("wonik_allegro").spec("right_hand"))
   arm.attach(hand, site=arm.site("attachment_site"), prefix=HAND_PREFIX)
+  if gravity_compensation:
+    for body in arm.bodies:
+      body.gravcomp = 1.0
   return arm
 
 
@@ -96,7 +101,7 @@ def kuka_allegro_cfg(cfg: RobotCfg | None = None) -> EntityCfg:
     effort_limit=cfg.finger_effort_limit,
   )
   return EntityCfg(
-    spec_fn=kuka_allegro_spec,
+    spec_fn=lambda: kuka_allegro_spec(cfg.gravity_compensation),
     init_state=EntityCfg.InitialStateCfg(pos=cfg.base_pos, joint_pos=home_joint_pos(cfg),
                                          joint_vel={".*": 0.0}),
     articulation=EntityArticulationInfoCfg(

@@ -1,0 +1,48 @@
+"""`disagg <command>`: every flag comes from the dataclasses in `disagg.config` (tyro)."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# mjlab makes Warp print every kernel it compiles; keep the terminal for our progress bar unless asked.
+os.environ.setdefault("MJLAB_WARP_QUIET", "1")
+
+import tyro  # noqa: E402
+
+from disagg.config import PlayCfg  # noqa: E402
+
+
+def play(cfg: PlayCfg) -> None:
+  from disagg.eval.play import run_play
+
+  run_play(cfg)
+
+
+COMMANDS = {"play": (PlayCfg, play)}
+
+
+def main(argv: list[str] | None = None) -> int:
+  argv = list(sys.argv[1:] if argv is None else argv)
+  if not argv or argv[0] not in COMMANDS:
+    names = ", ".join(COMMANDS)
+    shown = argv[0] if argv else "(none)"
+    if argv and argv[0] in ("-h", "--help"):
+      print(f"usage: disagg {{{names}}} [--help]")
+      return 0
+    print(f"disagg: command {shown}: must be one of {names}", file=sys.stderr)
+    return 2
+  cfg_type, run = COMMANDS[argv[0]]
+  import mjlab
+
+  cfg = tyro.cli(cfg_type, args=argv[1:], prog=f"disagg {argv[0]}", config=mjlab.TYRO_FLAGS)
+  try:
+    run(cfg)
+  except ValueError as err:
+    print(f"disagg {argv[0]}: {err}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

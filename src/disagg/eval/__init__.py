@@ -1,0 +1,1 @@
+"""Evaluation: play, frames and videos (metrics, benchmarks and protocols join here)."""

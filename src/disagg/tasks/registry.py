@@ -1,0 +1,58 @@
+"""Task names -> task configs and envs; the grasp tasks are also registered with mjlab's registry."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import replace
+
+from mjlab.rl import RslRlOnPolicyRunnerCfg
+from mjlab.tasks.registry import list_tasks, register_mjlab_task
+
+from disagg.tasks.grasp import GraspEnv, GraspTaskCfg, make_env_cfg
+
+GRASP_TASKS: dict[str, str] = {
+  "Disagg-Grasp-KukaAllegro-State": "state",
+  "Disagg-Grasp-KukaAllegro-Depth": "depth",
+  "Disagg-Grasp-KukaAllegro-StereoRGB": "stereo_rgb",
+}
+"""Task name -> sensor kind."""
+
+
+def task_names() -> list[str]:
+  return list(GRASP_TASKS)
+
+
+def task_cfg(name: str) -> GraspTaskCfg:
+  """The default config of a named task."""
+  if name not in GRASP_TASKS:
+    raise ValueError(f"--task {name}: unknown; must be one of {', '.join(GRASP_TASKS)}")
+  return GraspTaskCfg(kind=GRASP_TASKS[name])
+
+
+def make_env(name: str, num_envs: int, device: str = "cpu", cfg: GraspTaskCfg | None = None,
+             play: bool = False, seed: int | None = None) -> GraspEnv:
+  """Build a named task's env; `cfg` overrides its default config (its `kind` must match the name)."""
+  default = task_cfg(name)
+  cfg = copy.deepcopy(cfg) if cfg is not None else default
+  if cfg.kind != default.kind:
+    raise ValueError(f"task {name} has sensors '{default.kind}', the config given has '{cfg.kind}'")
+  env_cfg = make_env_cfg(cfg, num_envs, play=play)
+  env_cfg.seed = seed
+  return GraspEnv(env_cfg, device=device, goal=cfg.table.goal,
+                  success_threshold=cfg.rewards.success_threshold)
+
+
+def _rsl_rl_cfg(name: str) -> RslRlOnPolicyRunnerCfg:
+  """Lets mjlab's own `train` script run the state task with rsl_rl (our learner is `disagg train`)."""
+  cfg = RslRlOnPolicyRunnerCfg(experiment_name=name.lower())
+  return replace(cfg, obs_groups={"actor": ("proprio",), "critic": ("proprio", "privileged")})
+
+
+def register_with_mjlab() -> None:
+  """Make the grasp tasks visible to mjlab tooling (`list_envs`, `train`, `play`)."""
+  registered = set(list_tasks())
+  for name in GRASP_TASKS:
+    if name not in registered:
+      cfg = task_cfg(name)
+      register_mjlab_task(task_id=name, env_cfg=make_env_cfg(cfg, 1),
+                          play_env_cfg=make_env_cfg(cfg, 1, play=True), rl_cfg=_rsl_rl_cfg(name))
