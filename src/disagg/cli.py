@@ -5,12 +5,21 @@ from __future__ import annotations
 import os
 import sys
 
-# mjlab makes Warp print every kernel it compiles; keep the terminal for our progress bar unless asked.
-os.environ.setdefault("MJLAB_WARP_QUIET", "1")
+import tyro
 
-import tyro  # noqa: E402
+from disagg.config import PlayCfg
 
-from disagg.config import PlayCfg  # noqa: E402
+QUIET_ENV = "MJLAB_WARP_QUIET"
+"""Set to 0 to see Warp report every kernel module it loads or compiles."""
+
+
+def _quiet_warp() -> None:
+  """Warp logs every kernel module it loads; keep the terminal for the progress bar unless asked."""
+  import warp
+
+  if os.environ.get(QUIET_ENV, "1").lower() in ("1", "true", "yes"):
+    warp.config.quiet = True
+    warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
 
 
 def play(cfg: PlayCfg) -> None:
@@ -35,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
   cfg_type, run = COMMANDS[argv[0]]
   import mjlab
 
+  _quiet_warp()
   cfg = tyro.cli(cfg_type, args=argv[1:], prog=f"disagg {argv[0]}", config=mjlab.TYRO_FLAGS)
   try:
     run(cfg)

@@ -46,6 +46,8 @@ def run_play(cfg: PlayCfg) -> dict[str, float]:
     raise ValueError(f"--steps {cfg.steps}: must be >= 1")
   task.viewer_camera = task.kind == "state"
   device = resolve_device(cfg.device)
+  print(f"[disagg] building {cfg.num_envs} worlds of {cfg.task} on {device} (MuJoCo Warp compiles its "
+        "kernels on first use, then caches them)", flush=True)
   env = make_env(cfg.task, cfg.num_envs, device=device, cfg=task, play=True, seed=cfg.seed)
   generator = torch.Generator(device=env.device).manual_seed(cfg.seed)
   worlds = min(cfg.grid_worlds, cfg.num_envs)

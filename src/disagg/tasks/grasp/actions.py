@@ -1,6 +1,6 @@
 """The two action spaces.
 
-(a) `joint`: 23 relative joint-position targets, as Isaac Lab's Dexsuite (target = default + scale * a).
+(a) `joint`: 23 relative joint-position targets, as Isaac Lab's Dexsuite (target = q + scale * a).
 (b) `palm`: DextrAH's 11-D space, an absolute palm pose (3 position + 3 Euler angles, each action in
     [-1, 1] mapped into a box) plus 5 hand synergies mapped to the 16 finger targets by `SYNERGIES`.
     The palm pose becomes arm joint targets by damped least-squares IK (mjlab's `DifferentialIKAction`,
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from mjlab.envs.mdp.actions import JointPositionActionCfg
+from mjlab.envs.mdp.actions.actions import RelativeJointPositionAction, RelativeJointPositionActionCfg
 from mjlab.envs.mdp.actions.differential_ik import DifferentialIKAction, DifferentialIKActionCfg
 from mjlab.utils.lab_api.math import quat_from_euler_xyz, quat_mul
 
@@ -78,11 +78,27 @@ class PalmActionCfg:
   """Weight pulling the redundant arm toward its home posture."""
 
 
-def joint_action_term(cfg: JointActionCfg) -> JointPositionActionCfg:
+@dataclass(kw_only=True)
+class ClampedRelativeJointActionCfg(RelativeJointPositionActionCfg):
+  """mjlab's relative joint-position action, with targets clamped to the soft joint limits."""
+
+  def build(self, env) -> ClampedRelativeJointAction:
+    return ClampedRelativeJointAction(self, env)
+
+
+class ClampedRelativeJointAction(RelativeJointPositionAction):
+  def apply_actions(self) -> None:
+    limits = self._entity.data.soft_joint_pos_limits[:, self._target_ids]
+    target = self._entity.data.joint_pos[:, self._target_ids] + self._processed_actions
+    target = torch.clamp(target, limits[..., 0], limits[..., 1])
+    self._entity.set_joint_position_target(target, joint_ids=self._target_ids)
+
+
+def joint_action_term(cfg: JointActionCfg) -> ClampedRelativeJointActionCfg:
   scale = {joint: cfg.arm_scale for joint in ARM_JOINTS}
   scale.update({joint: cfg.finger_scale for joint in HAND_JOINTS})
-  return JointPositionActionCfg(entity_name="robot", actuator_names=(*ARM_JOINTS, *HAND_JOINTS),
-                                preserve_order=True, scale=scale, use_default_offset=True)
+  return ClampedRelativeJointActionCfg(entity_name="robot", actuator_names=(*ARM_JOINTS, *HAND_JOINTS),
+                                       preserve_order=True, scale=scale)
 
 
 @dataclass(kw_only=True)

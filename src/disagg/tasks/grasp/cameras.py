@@ -67,9 +67,9 @@ class CameraCfg:
 
   resolution: str = "160x120"
   """Image size, WIDTHxHEIGHT: one of 80x60, 160x120, 320x240."""
-  pos: tuple[float, float, float] = (1.25, 0.45, 0.85)
+  pos: tuple[float, float, float] = (1.2, 0.4, 0.95)
   """Camera position in the env frame [m] (the table centre is at (0.5, 0, 0.25))."""
-  look_at: tuple[float, float, float] = (0.5, 0.0, 0.35)
+  look_at: tuple[float, float, float] = (0.5, 0.0, 0.32)
   """Point the camera looks at [m]."""
   horizontal_fov_deg: float = 48.0
   """Horizontal field of view [deg]."""

@@ -34,7 +34,7 @@ class GraspEnv(ManagerBasedRlEnv):
 
   def _reset_idx(self, env_ids: torch.Tensor | None = None) -> None:
     # Called on the terminal state, before mjlab resets it: keep what the episode ended with.
-    if env_ids is not None and hasattr(self, "_final_success"):
+    if env_ids is not None:
       self._final_success[env_ids] = self.success()[env_ids]
       self._final_length[env_ids] = self.episode_length_buf[env_ids]
     super()._reset_idx(env_ids)

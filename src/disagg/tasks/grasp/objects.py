@@ -84,8 +84,10 @@ def _procedural_mesh(shape: str, size: float, rng: np.random.Generator, hull_poi
   elif shape == "ellipsoid":
     mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
     mesh.apply_scale(aspect)
-  else:
-    mesh = trimesh.PointCloud(rng.uniform(-0.5, 0.5, size=(hull_points, 3)) * aspect).convex_hull
+  else:  # points on a stretched sphere: an irregular but stocky convex blob
+    directions = rng.normal(size=(hull_points, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    mesh = trimesh.PointCloud(0.5 * directions * aspect).convex_hull
   return _normalize(mesh, size)
 
 

@@ -1,0 +1,139 @@
+"""Env-steps/s against num_envs for every grasp task variant, and the simulator's memory per world.
+
+Each (variant, num_envs) point runs in a fresh process, so its memory is its own: on CPU the growth of
+the process's resident memory from just before the env is built to after the timed steps; on a GPU the
+growth of device memory in use (cudaMemGetInfo, which sees Warp's allocations as well as torch's).
+A line fitted through the world counts splits memory into a fixed part and a per-world part.
+
+  python benchmarks/env_throughput.py --device cpu --num-envs 4 16 64 --steps 20
+  python benchmarks/env_throughput.py --device cuda --num-envs 256 1024 4096 --steps 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+VARIANTS = {
+  "State": ("Disagg-Grasp-KukaAllegro-State", "160x120"),
+  "Depth 80x60": ("Disagg-Grasp-KukaAllegro-Depth", "80x60"),
+  "Depth 160x120": ("Disagg-Grasp-KukaAllegro-Depth", "160x120"),
+  "Depth 320x240": ("Disagg-Grasp-KukaAllegro-Depth", "320x240"),
+  "StereoRGB 160x120": ("Disagg-Grasp-KukaAllegro-StereoRGB", "160x120"),
+}
+
+
+def _memory_bytes(device: str) -> int:
+  if device.startswith("cuda"):
+    import torch
+
+    torch.cuda.synchronize()
+    free, total = torch.cuda.mem_get_info()
+    return total - free
+  import psutil
+
+  return psutil.Process().memory_info().rss
+
+
+def worker(variant: str, num_envs: int, steps: int, warmup: int, device: str) -> dict:
+  import torch
+
+  from disagg.tasks import make_env, task_cfg
+
+  task, resolution = VARIANTS[variant]
+  if device.startswith("cuda"):
+    torch.cuda.init()
+  before = _memory_bytes(device)
+  cfg = task_cfg(task)
+  cfg.camera.resolution = resolution
+  env = make_env(task, num_envs, device=device, cfg=cfg, seed=0)
+  env.reset()
+  action = torch.zeros(num_envs, env.action_manager.total_action_dim, device=env.device)
+  for _ in range(warmup):
+    env.step(action)
+  if device.startswith("cuda"):
+    torch.cuda.synchronize()
+  start = time.perf_counter()
+  for _ in range(steps):
+    env.step(action)
+  if device.startswith("cuda"):
+    torch.cuda.synchronize()
+  elapsed = time.perf_counter() - start
+  return {"variant": variant, "num_envs": num_envs, "env_steps_per_s": steps * num_envs / elapsed,
+          "memory_bytes": _memory_bytes(device) - before}
+
+
+def _fit(points: list[tuple[int, int]]) -> tuple[float, float]:
+  """Least-squares line memory = fixed + per_world * num_envs."""
+  n = len(points)
+  mx = sum(x for x, _ in points) / n
+  my = sum(y for _, y in points) / n
+  sxx = sum((x - mx) ** 2 for x, _ in points)
+  slope = sum((x - mx) * (y - my) for x, y in points) / sxx if sxx else float("nan")
+  return my - slope * mx, slope
+
+
+def _hardware(device: str) -> str:
+  if device.startswith("cuda"):
+    import torch
+
+    return torch.cuda.get_device_name(0)
+  return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--device", default="cpu", help="cpu or cuda")
+  parser.add_argument("--num-envs", type=int, nargs="+", default=[4, 16, 64], help="world counts (>= 2 of them)")
+  parser.add_argument("--steps", type=int, default=20, help="timed steps per point")
+  parser.add_argument("--warmup", type=int, default=3, help="untimed steps first (kernel compilation)")
+  parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS), metavar="V")
+  parser.add_argument("--json", default=None, help="also write the results here")
+  parser.add_argument("--worker", nargs=2, metavar=("VARIANT", "NUM_ENVS"), help=argparse.SUPPRESS)
+  args = parser.parse_args()
+  device = "cuda:0" if args.device == "cuda" else args.device
+
+  if args.worker:
+    print(json.dumps(worker(args.worker[0], int(args.worker[1]), args.steps, args.warmup, device)))
+    return
+  if len(set(args.num_envs)) < 2:
+    parser.error(f"--num-envs {args.num_envs}: give at least two different world counts")
+
+  results = []
+  for variant in args.variants:
+    for n in args.num_envs:
+      cmd = [sys.executable, __file__, "--device", args.device, "--steps", str(args.steps),
+             "--warmup", str(args.warmup), "--worker", variant, str(n)]
+      proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "MJLAB_WARP_QUIET": "1"})
+      if proc.returncode != 0:
+        print(f"{variant} x {n}: failed\n{proc.stderr[-2000:]}", file=sys.stderr)
+        continue
+      results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+      r = results[-1]
+      print(f"  {variant:<18} {n:>6} envs  {r['env_steps_per_s']:>10.1f} env-steps/s  "
+            f"{r['memory_bytes'] / 2**20:>8.1f} MiB", file=sys.stderr, flush=True)
+
+  print(f"\nenv throughput on {device} ({_hardware(device)}), zero actions, palm action space, "
+        f"{args.steps} timed steps after {args.warmup} warm-up")
+  counts = sorted(set(args.num_envs))
+  print("| variant | " + " | ".join(f"{n} envs" for n in counts) + " | fixed MiB | per-world MiB |")
+  print("|---" * (len(counts) + 3) + "|")
+  for variant in args.variants:
+    rows = {r["num_envs"]: r for r in results if r["variant"] == variant}
+    if not rows:
+      continue
+    fixed, per_world = _fit([(n, r["memory_bytes"]) for n, r in rows.items()])
+    cells = [f"{rows[n]['env_steps_per_s']:.1f}" if n in rows else "-" for n in counts]
+    print(f"| {variant} | " + " | ".join(cells) + f" | {fixed / 2**20:.1f} | {per_world / 2**20:.3f} |")
+  if args.json:
+    with open(args.json, "w") as f:
+      json.dump({"device": device, "hardware": _hardware(device), "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+  main()
