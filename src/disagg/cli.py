@@ -7,7 +7,7 @@ import sys
 
 import tyro
 
-from disagg.config import PlayCfg
+from disagg.config import PlayCfg, TrainCfg
 
 QUIET_ENV = "MJLAB_WARP_QUIET"
 """Set to 0 to see Warp report every kernel module it loads or compiles."""
@@ -28,7 +28,13 @@ def play(cfg: PlayCfg) -> None:
   run_play(cfg)
 
 
-COMMANDS = {"play": (PlayCfg, play)}
+def train(cfg: TrainCfg) -> None:
+  from disagg.rl.train import run_train
+
+  run_train(cfg)
+
+
+COMMANDS = {"train": (TrainCfg, train), "play": (PlayCfg, play)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
   except ValueError as err:
     print(f"disagg {argv[0]}: {err}", file=sys.stderr)
     return 2
+  except KeyboardInterrupt:
+    return 130
   return 0
 
 

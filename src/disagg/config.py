@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from disagg.rl.learner import LearnerCfg
 from disagg.tasks.grasp import GraspTaskCfg
 from disagg.tasks.grasp.cameras import parse_resolution
 
@@ -17,7 +18,7 @@ class TaskSelect:
   """Which task to run, with the most used task knobs lifted to the top level."""
 
   task: str = "Disagg-Grasp-KukaAllegro-Depth"
-  """Task name: Disagg-Grasp-KukaAllegro-{State,Depth,StereoRGB}."""
+  """Task name: Disagg-Grasp-KukaAllegro-{State,Depth,StereoRGB}, Disagg-Toy-{Memory,PixelReach}, or an mjlab task."""
   num_envs: int = 16
   """Parallel environments (worlds)."""
   device: Device = "cuda"
@@ -33,16 +34,21 @@ class TaskSelect:
   env: GraspTaskCfg | None = None
   """Every other task knob (e.g. --env.camera.noise.dropout-prob 0.1); its kind follows --task."""
 
-  def resolved_task_cfg(self) -> GraspTaskCfg:
-    """The task config with the top-level overrides applied; checks them before anything runs."""
-    from disagg.tasks import task_cfg
+  def resolved_task_cfg(self) -> GraspTaskCfg | None:
+    """The grasp-task config with the top-level overrides applied (None for other tasks); checks them."""
+    from disagg.tasks import GRASP_TASKS, task_cfg
 
+    if self.num_envs < 1:
+      raise ValueError(f"--num-envs {self.num_envs}: must be >= 1")
+    if self.task not in GRASP_TASKS:
+      given = [f for f in ("resolution", "objects", "action", "env") if getattr(self, f) is not None]
+      if given:
+        raise ValueError(f"--{given[0]} applies to the grasp tasks only, not to --task {self.task}")
+      return None
     cfg = task_cfg(self.task)
     if self.env is not None:
       self.env.kind = cfg.kind
       cfg = self.env
-    if self.num_envs < 1:
-      raise ValueError(f"--num-envs {self.num_envs}: must be >= 1")
     if self.resolution is not None:
       cfg.camera.resolution = self.resolution
     parse_resolution(cfg.camera.resolution)
@@ -59,6 +65,8 @@ class PlayCfg(TaskSelect):
 
   steps: int = 120
   """Environment steps to run."""
+  checkpoint: Path | None = None
+  """A `disagg train` checkpoint: run its policy deterministically instead of --actions."""
   actions: Literal["zero", "random"] = "random"
   """Actions to send: all zeros, or uniform in [-1, 1]."""
   out: Path = Path("out/play")
@@ -68,4 +76,20 @@ class PlayCfg(TaskSelect):
   video_fps: int = 30
   """Frame rate of the video (one frame every 60/video_fps policy steps)."""
   num_envs: int = field(default=8)
+  """Parallel environments (worlds)."""
+
+
+@dataclass
+class TrainCfg(TaskSelect):
+  """`disagg train`: PPO on a task, with TensorBoard logs, checkpoints and exact resume."""
+
+  iterations: int = 100
+  """PPO iterations (each: horizon steps of every env, then the update)."""
+  log_dir: Path = Path("runs/train")
+  """Folder for TensorBoard events and checkpoints (model_<iteration>.pt, last.pt)."""
+  resume: Path | None = None
+  """Checkpoint to continue from; the run then goes on to --iterations in total."""
+  learner: LearnerCfg = field(default_factory=LearnerCfg)
+  """PPO, network sizes, observation groups, checkpoint interval."""
+  num_envs: int = field(default=64)
   """Parallel environments (worlds)."""

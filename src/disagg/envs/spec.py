@@ -1,0 +1,103 @@
+"""The contract between environments and the learner: what a group of envs observes and returns.
+
+A learner derives every buffer (and, later, the wire layout) from an `EnvSpec` alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+DTYPES = {"float32": torch.float32, "float16": torch.float16, "uint16": torch.uint16, "uint8": torch.uint8,
+          "bool": torch.bool}
+"""Observation dtypes an env may declare, by name."""
+IMAGE_DTYPES = ("uint16", "uint8")
+"""Dtypes that mark an image group (never normalized, converted to float inside the model)."""
+
+
+@dataclass(frozen=True)
+class ObsSpec:
+  """One observation group: name, per-env shape, dtype name."""
+
+  name: str
+  shape: tuple[int, ...]
+  dtype: str
+
+  def __post_init__(self) -> None:
+    if self.dtype not in DTYPES:
+      raise ValueError(f"observation {self.name}: dtype {self.dtype} must be one of {', '.join(DTYPES)}")
+
+  @property
+  def torch_dtype(self) -> torch.dtype:
+    return DTYPES[self.dtype]
+
+  @property
+  def is_image(self) -> bool:
+    return self.dtype in IMAGE_DTYPES or len(self.shape) >= 3
+
+  @property
+  def nbytes(self) -> int:
+    """Bytes of one env's observation."""
+    count = 1
+    for d in self.shape:
+      count *= d
+    return count * torch.empty((), dtype=self.torch_dtype).element_size()
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+  """What a group of envs observes and how it acts."""
+
+  obs: tuple[ObsSpec, ...]
+  action_dim: int
+  num_envs: int
+  episode_length: int
+  """Longest episode, in policy steps."""
+  reward_terms: tuple[str, ...] = ()
+  """Names of the reward terms reported per step."""
+
+  def group(self, name: str) -> ObsSpec:
+    for spec in self.obs:
+      if spec.name == name:
+        return spec
+    raise KeyError(f"observation group {name}: the env has {', '.join(s.name for s in self.obs)}")
+
+  @property
+  def names(self) -> tuple[str, ...]:
+    return tuple(s.name for s in self.obs)
+
+  def to_dict(self) -> dict:
+    return asdict(self)
+
+  @classmethod
+  def from_dict(cls, d: dict) -> EnvSpec:
+    obs = tuple(ObsSpec(o["name"], tuple(o["shape"]), o["dtype"]) for o in d["obs"])
+    return cls(obs=obs, action_dim=d["action_dim"], num_envs=d["num_envs"],
+               episode_length=d["episode_length"], reward_terms=tuple(d["reward_terms"]))
+
+
+@dataclass
+class StepBatch:
+  """What one step of a group of N envs returns."""
+
+  obs: dict[str, torch.Tensor]
+  """Group name -> [N, *shape] in the group's dtype (after auto-reset for finished envs)."""
+  reward: torch.Tensor
+  """[N] float32."""
+  terminated: torch.Tensor
+  """[N] bool: the episode ended in a terminal state (no bootstrap)."""
+  truncated: torch.Tensor
+  """[N] bool: the episode hit its time limit (bootstrap from the value)."""
+  episode_return: torch.Tensor
+  """[N] float32: return of the episode that ended this step (meaningful where done)."""
+  episode_length: torch.Tensor
+  """[N] int64: length of the episode that ended this step."""
+  episode_success: torch.Tensor
+  """[N] bool: whether the episode that ended this step succeeded."""
+  reward_terms: dict[str, torch.Tensor] = field(default_factory=dict)
+  """Term name -> [N] float32, this step's weighted reward terms."""
+
+  @property
+  def done(self) -> torch.Tensor:
+    return self.terminated | self.truncated

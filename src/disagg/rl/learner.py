@@ -1,0 +1,194 @@
+"""The learner loop: roll out H steps through an env group, update with PPO, log, checkpoint.
+
+The env group (`reset()`, `step(actions) -> StepBatch`, `spec`) may be local or remote; nothing here knows.
+Checkpoints are written atomically and hold everything a bitwise-exact resume needs: weights, optimizer,
+normalizers, RNG states, the rollout carry (last observation, LSTM states, episode starts), the env's own
+state when it can give one, iteration and curriculum state.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from disagg.rl.models import ModelCfg, Policy
+from disagg.rl.ppo import PPO, PPOCfg
+from disagg.rl.storage import RolloutStorage
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class LearnerCfg:
+  """What the learner trains and how."""
+
+  ppo: PPOCfg = field(default_factory=PPOCfg)
+  model: ModelCfg = field(default_factory=ModelCfg)
+  actor_groups: tuple[str, ...] | None = None
+  """Observation groups the actor sees (default: proprio + every image group, or mjlab's 'actor')."""
+  critic_groups: tuple[str, ...] | None = None
+  """Observation groups the critic sees (default: proprio + privileged, or mjlab's 'critic')."""
+  save_interval: int = 50
+  """Iterations between checkpoints (one is also written at the end and on Ctrl-C)."""
+
+
+def default_groups(names: tuple[str, ...], images: tuple[str, ...]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+  """Actor and critic groups for our tasks (proprio / privileged) or mjlab's (actor / critic)."""
+  if "proprio" in names:
+    critic = ("proprio", "privileged") if "privileged" in names else ("proprio",)
+    return ("proprio", *images), critic
+  if "actor" in names:
+    return ("actor", *images), ("critic",) if "critic" in names else ("actor",)
+  raise ValueError(f"observation groups {names}: set --actor-groups and --critic-groups")
+
+
+def atomic_save(obj, path: Path) -> None:
+  """torch.save to a temporary file in the same folder, fsync, then rename over `path`."""
+  path = Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.name}.tmp")
+  with open(tmp, "wb") as f:
+    torch.save(obj, f)
+    f.flush()
+    os.fsync(f.fileno())
+  os.replace(tmp, path)
+
+
+def _rng_state(generator: torch.Generator) -> dict:
+  state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+           "generator": generator.get_state()}
+  if torch.cuda.is_available():
+    state["cuda"] = torch.cuda.get_rng_state_all()
+  return state
+
+
+def _set_rng_state(state: dict, generator: torch.Generator) -> None:
+  torch.set_rng_state(state["torch"])
+  np.random.set_state(state["numpy"])
+  random.setstate(state["python"])
+  generator.set_state(state["generator"])
+  if "cuda" in state and torch.cuda.is_available():
+    torch.cuda.set_rng_state_all(state["cuda"])
+
+
+class Learner:
+  """Owns the policy, the storage and PPO; drives an env group."""
+
+  def __init__(self, envs, cfg: LearnerCfg, device, seed: int = 0) -> None:
+    self.envs, self.cfg, self.device = envs, cfg, torch.device(device)
+    spec = envs.spec
+    torch.manual_seed(seed)
+    images = tuple(s.name for s in spec.obs if s.is_image)
+    actor, critic = default_groups(spec.names, images)
+    self.policy = Policy(spec, cfg.model, cfg.actor_groups or actor, cfg.critic_groups or critic).to(self.device)
+    self.ppo = PPO(self.policy, cfg.ppo, self.device)
+    groups = tuple(dict.fromkeys((*self.policy.actor_groups, *self.policy.critic_groups)))
+    cores = {"actor": self.policy.actor_core, "critic": self.policy.critic_core}
+    self.storage = RolloutStorage(spec, groups, cfg.ppo.horizon, cfg.ppo.seq_len,
+                                  {k: (c.layers, c.hidden) if c.lstm is not None else (0, 0) for k, c in cores.items()},
+                                  self.device)
+    self.generator = torch.Generator(device=self.device).manual_seed(seed)
+    self.iteration = 0
+    self.obs = envs.reset()
+    self.state = self.policy.initial_state(spec.num_envs, self.device)
+    self.starts = torch.ones(spec.num_envs, dtype=torch.bool, device=self.device)
+
+  def _sample(self, mean: torch.Tensor) -> torch.Tensor:
+    noise = torch.randn(mean.shape, generator=self.generator, device=mean.device)
+    return mean + noise * self.policy.log_std.exp()
+
+  @torch.no_grad()
+  def rollout(self) -> dict[str, float]:
+    """H steps through the envs into the storage; returns episode statistics of the episodes that ended."""
+    cfg = self.cfg.ppo
+    self.ppo.begin_rollout()
+    returns, lengths, successes, terms = [], [], [], {}
+    for t in range(cfg.horizon):
+      mean, value_norm, next_state = self.policy.act(self.obs, self.state, self.starts)
+      actions = self._sample(mean)
+      log_prob = self.ppo.distribution(mean).log_prob(actions).sum(-1)
+      value = self.ppo.denormalize(value_norm)
+      self.storage.add(t, self.obs, self.state, self.starts, actions, mean, log_prob, value)
+      sent = actions.clamp(-cfg.clip_actions, cfg.clip_actions) if cfg.clip_actions > 0 else actions
+      batch = self.envs.step(sent)
+      reward = batch.reward.to(self.device) * cfg.reward_scale
+      reward = reward + cfg.gamma * value * batch.truncated.to(self.device).float()
+      done = batch.done.to(self.device)
+      self.storage.add_outcome(t, reward, done)
+      self.obs, self.state, self.starts = batch.obs, next_state, done
+      if done.any():
+        returns.append(batch.episode_return[done].float())
+        lengths.append(batch.episode_length[done].float())
+        successes.append(batch.episode_success[done].float())
+      for name, v in batch.reward_terms.items():
+        terms[name] = terms.get(name, 0.0) + float(v.float().mean()) / cfg.horizon
+    _, next_value, _ = self.policy.act(self.obs, self.state, self.starts)
+    self.storage.compute_returns(self.ppo.denormalize(next_value), cfg.gamma, cfg.lam)
+    stats = {f"reward_terms/{k}": v for k, v in terms.items()}
+    if returns:
+      stats |= {"episode/return": float(torch.cat(returns).mean()),
+                "episode/length": float(torch.cat(lengths).mean()),
+                "episode/success": float(torch.cat(successes).mean()), "episode/count": float(sum(map(len, returns)))}
+    return stats
+
+  def iterate(self, total_iterations: int) -> dict[str, float]:
+    """One rollout and one PPO update; returns every logged scalar."""
+    start = time.perf_counter()
+    stats = self.rollout()
+    collect = time.perf_counter() - start
+    self.ppo.linear_lr(self.iteration, total_iterations)
+    stats |= self.ppo.update(self.storage, self.generator)
+    self.policy.update_normalizers(self.storage.obs)
+    self.iteration += 1
+    elapsed = time.perf_counter() - start
+    steps = self.cfg.ppo.horizon * self.envs.spec.num_envs
+    stats |= {"perf/env_steps_per_s": steps / elapsed, "perf/collect_s": collect, "perf/update_s": elapsed - collect,
+              "perf/storage_bytes": float(self.storage.nbytes()), "perf/learner_memory_bytes": float(self.memory_bytes())}
+    return stats
+
+  def memory_bytes(self) -> int:
+    """Peak device memory on a GPU; on CPU the storage (process memory also holds the simulator)."""
+    if self.device.type == "cuda":
+      return torch.cuda.max_memory_allocated(self.device)
+    return self.storage.nbytes()
+
+  # Checkpoints.
+
+  def state_dict(self) -> dict:
+    env_state = self.envs.state_dict() if hasattr(self.envs, "state_dict") else None
+    curriculum = self.envs.curriculum_state() if hasattr(self.envs, "curriculum_state") else {}
+    return {"version": CHECKPOINT_VERSION, "iteration": self.iteration, "policy": self.policy.state_dict(),
+            "ppo": self.ppo.state_dict(), "rng": _rng_state(self.generator),
+            "carry": {"obs": self.obs, "state": self.state, "starts": self.starts}, "env": env_state,
+            "curriculum": curriculum, "spec": self.envs.spec.to_dict(),
+            "groups": {"actor": self.policy.actor_groups, "critic": self.policy.critic_groups},
+            "config": asdict(self.cfg)}
+
+  def save(self, path: Path) -> None:
+    atomic_save(self.state_dict(), path)
+
+  def load(self, path: Path) -> None:
+    state = torch.load(path, map_location=self.device, weights_only=False)
+    if state.get("version") != CHECKPOINT_VERSION:
+      raise ValueError(f"--resume {path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
+    if state["spec"] != self.envs.spec.to_dict():
+      raise ValueError(f"--resume {path}: the checkpoint's env spec differs from this run's "
+                       f"(num_envs, observation groups or actions)")
+    self.policy.load_state_dict(state["policy"])
+    self.ppo.load_state_dict(state["ppo"])
+    _set_rng_state(state["rng"], self.generator)
+    self.iteration = state["iteration"]
+    if state["env"] is not None and hasattr(self.envs, "load_state_dict"):
+      self.envs.load_state_dict(state["env"])
+      carry = state["carry"]
+      self.obs = {k: v.to(self.device) for k, v in carry["obs"].items()}
+      self.state = carry["state"]
+      self.starts = carry["starts"]
+    if state["curriculum"] and hasattr(self.envs, "load_curriculum_state"):
+      self.envs.load_curriculum_state(state["curriculum"])

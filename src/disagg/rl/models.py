@@ -1,0 +1,186 @@
+"""The policy: image encoder(s) -> LSTM -> MLP -> Gaussian actor, and a separate recurrent critic.
+
+Paper (Singh et al.) depth actor: 4 conv layers [16, 32, 64, 128] with LayerNorm and ReLU, a linear layer
+to a 32-d embedding, concatenated with the normalized `proprio`; a 2-layer LSTM of 1024; an MLP
+[512, 512, 256] (ELU); a Gaussian head with a learned state-independent log-std. The critic sees
+`privileged` + `proprio` through its own LSTM (1024) and MLP [1024, 512]. A size of 0 for an LSTM makes
+that part a plain MLP (the state-only actor). Images arrive in their env dtype (uint16 mm, uint8 RGB) and
+become float only here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from disagg.envs.spec import EnvSpec, ObsSpec
+from disagg.rl.normalizers import RunningNorm
+
+State = tuple[torch.Tensor, torch.Tensor]
+"""LSTM (h, c), each [layers, N, hidden]; empty tensors for an MLP."""
+
+
+@dataclass
+class ModelCfg:
+  """Network sizes and input scaling."""
+
+  conv_channels: tuple[int, ...] = (16, 32, 64, 128)
+  """Filters of each conv layer of the image encoder."""
+  conv_kernel: int = 3
+  """Conv kernel size."""
+  conv_stride: int = 2
+  """Conv stride."""
+  embedding_dim: int = 32
+  """Image embedding size."""
+  actor_rnn_hidden: int = 1024
+  """Actor LSTM units (0: no LSTM, an MLP actor)."""
+  actor_rnn_layers: int = 2
+  """Actor LSTM layers."""
+  actor_mlp: tuple[int, ...] = (512, 512, 256)
+  """Actor MLP after the LSTM."""
+  critic_rnn_hidden: int = 1024
+  """Critic LSTM units (0: an MLP critic)."""
+  critic_rnn_layers: int = 1
+  """Critic LSTM layers."""
+  critic_mlp: tuple[int, ...] = (1024, 512)
+  """Critic MLP after the LSTM."""
+  init_log_std: float = 0.0
+  """Initial log standard deviation of the Gaussian."""
+  depth_near_mm: float = 500.0
+  """Depth mapped to 0 [mm]."""
+  depth_far_mm: float = 1300.0
+  """Depth mapped to 1 [mm]."""
+  bf16_encoder: bool = False
+  """Run the image encoder under bf16 autocast."""
+
+
+def mlp(sizes: list[int], activation=nn.ELU, last_activation: bool = True) -> nn.Sequential:
+  layers: list[nn.Module] = []
+  for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+    layers.append(nn.Linear(a, b))
+    if last_activation or i < len(sizes) - 2:
+      layers.append(activation())
+  return nn.Sequential(*layers)
+
+
+class ImageEncoder(nn.Module):
+  """[N, C, H, W] (or [N, V, C, H, W] stereo) in env dtype -> [N, embedding] float."""
+
+  def __init__(self, spec: ObsSpec, cfg: ModelCfg) -> None:
+    super().__init__()
+    shape = spec.shape
+    channels = shape[0] * shape[1] if len(shape) == 4 else shape[0]
+    height, width = shape[-2:]
+    self.dtype, self.cfg = spec.dtype, cfg
+    layers: list[nn.Module] = []
+    for out in cfg.conv_channels:
+      height = (height + 2 * (cfg.conv_kernel // 2) - cfg.conv_kernel) // cfg.conv_stride + 1
+      width = (width + 2 * (cfg.conv_kernel // 2) - cfg.conv_kernel) // cfg.conv_stride + 1
+      layers += [nn.Conv2d(channels, out, cfg.conv_kernel, cfg.conv_stride, cfg.conv_kernel // 2),
+                 nn.LayerNorm([out, max(height, 1), max(width, 1)]), nn.ReLU()]
+      channels = out
+    self.convs = nn.Sequential(*layers)
+    self.head = nn.Linear(channels * max(height, 1) * max(width, 1), cfg.embedding_dim)
+
+  def to_float(self, x: torch.Tensor) -> torch.Tensor:
+    if self.dtype == "uint16":  # depth millimetres -> [0, 1] over [near, far]
+      near, far = self.cfg.depth_near_mm, self.cfg.depth_far_mm
+      return (x.float() - near) / (far - near)
+    if self.dtype == "uint8":
+      return x.float() / 255.0
+    return x.float()
+
+  def forward(self, x: torch.Tensor) -> torch.Tensor:
+    x = self.to_float(x)
+    if x.dim() == 5:  # stereo views stacked as channels
+      x = x.flatten(1, 2)
+    with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16_encoder):
+      out = self.head(self.convs(x).flatten(1))
+    return out.float()
+
+
+class RecurrentCore(nn.Module):
+  """LSTM stepped one time step at a time, state zeroed where an episode starts; identity if hidden == 0."""
+
+  def __init__(self, in_dim: int, hidden: int, layers: int) -> None:
+    super().__init__()
+    self.hidden, self.layers = hidden, layers
+    self.lstm = nn.LSTM(in_dim, hidden, layers) if hidden > 0 else None
+    self.out_dim = hidden if hidden > 0 else in_dim
+
+  def initial_state(self, n: int, device) -> State:
+    shape = (self.layers, n, self.hidden) if self.lstm is not None else (0, n, 0)
+    return torch.zeros(shape, device=device), torch.zeros(shape, device=device)
+
+  def forward(self, x: torch.Tensor, state: State, starts: torch.Tensor) -> tuple[torch.Tensor, State]:
+    """x [N, D], starts [N] bool -> [N, out], new state."""
+    if self.lstm is None:
+      return x, state
+    keep = (~starts).float().view(1, -1, 1)
+    out, (h, c) = self.lstm(x.unsqueeze(0), (state[0] * keep, state[1] * keep))
+    return out.squeeze(0), (h, c)
+
+
+class Policy(nn.Module):
+  """Actor and critic over an env's observation groups; normalizers of the vector groups inside."""
+
+  def __init__(self, spec: EnvSpec, cfg: ModelCfg, actor_groups: tuple[str, ...],
+               critic_groups: tuple[str, ...]) -> None:
+    super().__init__()
+    for name in (*actor_groups, *critic_groups):
+      spec.group(name)
+    self.actor_groups, self.critic_groups = actor_groups, critic_groups
+    self.image_groups = tuple(g for g in actor_groups if spec.group(g).is_image)
+    self.vector_groups = tuple(dict.fromkeys(g for g in (*actor_groups, *critic_groups)
+                                             if not spec.group(g).is_image))
+    self.norms = nn.ModuleDict({g: RunningNorm(spec.group(g).shape) for g in self.vector_groups})
+    self.encoders = nn.ModuleDict({g: ImageEncoder(spec.group(g), cfg) for g in self.image_groups})
+    actor_in = cfg.embedding_dim * len(self.image_groups) + sum(
+      math.prod(spec.group(g).shape) for g in actor_groups if g not in self.image_groups)
+    critic_in = sum(math.prod(spec.group(g).shape) for g in critic_groups)
+    self.actor_core = RecurrentCore(actor_in, cfg.actor_rnn_hidden, cfg.actor_rnn_layers)
+    self.actor_mlp = mlp([self.actor_core.out_dim, *cfg.actor_mlp])
+    self.mu = nn.Linear(cfg.actor_mlp[-1] if cfg.actor_mlp else self.actor_core.out_dim, spec.action_dim)
+    self.log_std = nn.Parameter(torch.full((spec.action_dim,), cfg.init_log_std))
+    self.critic_core = RecurrentCore(critic_in, cfg.critic_rnn_hidden, cfg.critic_rnn_layers)
+    self.critic_mlp = mlp([self.critic_core.out_dim, *cfg.critic_mlp])
+    self.value = nn.Linear(cfg.critic_mlp[-1] if cfg.critic_mlp else self.critic_core.out_dim, 1)
+
+  @property
+  def recurrent(self) -> bool:
+    return self.actor_core.lstm is not None or self.critic_core.lstm is not None
+
+  def initial_state(self, n: int, device) -> dict[str, State]:
+    return {"actor": self.actor_core.initial_state(n, device), "critic": self.critic_core.initial_state(n, device)}
+
+  def update_normalizers(self, obs: dict[str, torch.Tensor]) -> None:
+    for g, norm in self.norms.items():
+      norm.update(obs[g])
+
+  def _vector(self, obs: dict[str, torch.Tensor], groups) -> list[torch.Tensor]:
+    return [self.norms[g](obs[g].flatten(1)).flatten(1) if g in self.norms else obs[g].flatten(1) for g in groups]
+
+  def actor_features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    """[N, actor_in]: image embeddings then normalized vectors; images may be batched over time."""
+    images = [self.encoders[g](obs[g]) for g in self.image_groups]
+    vectors = self._vector(obs, [g for g in self.actor_groups if g not in self.image_groups])
+    return torch.cat(images + vectors, dim=-1)
+
+  def critic_features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    return torch.cat(self._vector(obs, self.critic_groups), dim=-1)
+
+  def step(self, actor_x: torch.Tensor, critic_x: torch.Tensor, state: dict[str, State],
+           starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, State]]:
+    """One time step from precomputed features -> mean [N, A], normalized value [N], new state."""
+    a, actor_state = self.actor_core(actor_x, state["actor"], starts)
+    c, critic_state = self.critic_core(critic_x, state["critic"], starts)
+    mean = self.mu(self.actor_mlp(a))
+    value = self.value(self.critic_mlp(c)).squeeze(-1)
+    return mean, value, {"actor": actor_state, "critic": critic_state}
+
+  def act(self, obs: dict[str, torch.Tensor], state: dict[str, State], starts: torch.Tensor):
+    """Rollout step: -> mean [N, A], normalized value [N], new state."""
+    return self.step(self.actor_features(obs), self.critic_features(obs), state, starts)

@@ -1,0 +1,185 @@
+"""PPO with truncated BPTT over the horizon (defaults: DextrAH's rl_games config).
+
+  ratio_t   = exp(log pi(a_t|s_t) - log pi_old(a_t|s_t))
+  L_clip    = E[max(-A_t ratio_t, -A_t clip(ratio_t, 1 - eps, 1 + eps))]
+  L_value   = E[max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2)]     (normalized values)
+  L_bounds  = E[sum relu(mu - b)^2 + relu(-b - mu)^2]
+  L         = L_clip + 0.5 c_v L_value - c_e H[pi] + c_b L_bounds
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+
+from disagg.rl.models import Policy
+from disagg.rl.normalizers import RunningNorm
+from disagg.rl.storage import RolloutStorage
+
+
+@dataclass
+class PPOCfg:
+  """PPO hyper-parameters."""
+
+  horizon: int = 16
+  """Steps per env per iteration."""
+  seq_len: int = 16
+  """Truncated-BPTT sequence length (a divisor of the horizon)."""
+  epochs: int = 4
+  """Passes over the rollout per iteration."""
+  num_minibatches: int = 4
+  """Mini-batches per epoch, split by environment."""
+  clip: float = 0.2
+  """Ratio and value clip (epsilon)."""
+  gamma: float = 0.998
+  """Discount."""
+  lam: float = 0.95
+  """GAE lambda."""
+  entropy_coef: float = 0.002
+  """Entropy bonus weight."""
+  value_coef: float = 4.0
+  """Value loss weight (times 0.5)."""
+  bounds_coef: float = 0.005
+  """Weight of the penalty on action means beyond +-bound."""
+  bound: float = 1.1
+  """Soft bound of the action mean."""
+  learning_rate: float = 1e-4
+  """Initial Adam learning rate."""
+  lr_schedule: Literal["adaptive", "linear", "fixed"] = "adaptive"
+  """'adaptive' on KL, 'linear' to 0 over the run, or 'fixed'."""
+  kl_target: float = 0.013
+  """Target KL of the adaptive schedule."""
+  lr_min: float = 1e-6
+  """Adaptive schedule floor."""
+  lr_max: float = 1e-2
+  """Adaptive schedule ceiling."""
+  max_grad_norm: float = 1.0
+  """Gradient-norm clip."""
+  reward_scale: float = 1.0
+  """Rewards are multiplied by this before anything else."""
+  normalize_value: bool = True
+  """Learn normalized values (running mean / std of the returns)."""
+  normalize_advantage: bool = True
+  """Standardize advantages over the whole rollout."""
+  clip_actions: float = 1.0
+  """Actions sent to the envs are clipped to +- this (0: no clip)."""
+
+
+class PPO:
+  def __init__(self, policy: Policy, cfg: PPOCfg, device) -> None:
+    self.policy, self.cfg = policy, cfg
+    self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
+    self.value_norm = RunningNorm(()).to(device) if cfg.normalize_value else None
+    self.learning_rate = cfg.learning_rate
+
+  # Values: the critic learns normalized values; storage and GAE use denormalized ones.
+  def denormalize(self, value: torch.Tensor) -> torch.Tensor:
+    return self.value_norm.denormalize(value) if self.value_norm is not None else value
+
+  def normalize(self, value: torch.Tensor) -> torch.Tensor:
+    if self.value_norm is None:
+      return value
+    return (value - self.value_norm.mean) / torch.sqrt(self.value_norm.var + self.value_norm.eps)
+
+  def distribution(self, mean: torch.Tensor) -> torch.distributions.Normal:
+    return torch.distributions.Normal(mean, self.policy.log_std.exp().expand_as(mean))
+
+  def evaluate(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Replay sequences [L, B, ...] from their stored first-step states -> means [L, B, A], values [L, B]."""
+    obs = batch["obs"]
+    length, width = batch["starts"].shape
+    flat = {g: x.flatten(0, 1) for g, x in obs.items()}  # all L * B frames through the encoders at once
+    actor_x = self.policy.actor_features(flat).view(length, width, -1)
+    critic_x = self.policy.critic_features(flat).view(length, width, -1)
+    state = batch["states"]
+    means, values = [], []
+    for t in range(length):
+      mean, value, state = self.policy.step(actor_x[t], critic_x[t], state, batch["starts"][t])
+      means.append(mean)
+      values.append(value)
+    return torch.stack(means), torch.stack(values)
+
+  def _adapt_lr(self, kl: float) -> None:
+    if self.cfg.lr_schedule != "adaptive":
+      return
+    if kl > 2.0 * self.cfg.kl_target:
+      self.learning_rate = max(self.learning_rate / 1.5, self.cfg.lr_min)
+    elif kl < 0.5 * self.cfg.kl_target:
+      self.learning_rate = min(self.learning_rate * 1.5, self.cfg.lr_max)
+    self.set_lr(self.learning_rate)
+
+  def set_lr(self, lr: float) -> None:
+    self.learning_rate = lr
+    for group in self.optimizer.param_groups:
+      group["lr"] = lr
+
+  def update(self, storage: RolloutStorage, generator: torch.Generator) -> dict[str, float]:
+    cfg = self.cfg
+    if self.value_norm is not None:
+      self.value_norm.update(storage.returns)
+    advantages = storage.advantages
+    if cfg.normalize_advantage:
+      storage.advantages.copy_((advantages - advantages.mean()) / (advantages.std() + 1e-8))
+    sums = {"loss/policy": 0.0, "loss/value": 0.0, "loss/bounds": 0.0, "entropy": 0.0, "kl": 0.0,
+            "clip_fraction": 0.0}
+    count = 0
+    for _ in range(cfg.epochs):
+      for env_ids in storage.minibatch_envs(cfg.num_minibatches, generator):
+        batch = storage.sequences(env_ids)
+        mean, value = self.evaluate(batch)
+        dist = self.distribution(mean)
+        log_prob = dist.log_prob(batch["actions"]).sum(-1)
+        ratio = torch.exp(log_prob - batch["log_prob"])
+        adv = batch["advantages"]
+        policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
+        target = self.normalize(batch["returns"])
+        old_value = self.normalize(batch["values"])
+        clipped = old_value + (value - old_value).clamp(-cfg.clip, cfg.clip)
+        value_loss = torch.max((value - target).square(), (clipped - target).square()).mean()
+        bounds_loss = ((mean - cfg.bound).clamp(min=0).square()
+                       + (-cfg.bound - mean).clamp(min=0).square()).sum(-1).mean()
+        entropy = dist.entropy().sum(-1).mean()
+        loss = (policy_loss + 0.5 * cfg.value_coef * value_loss - cfg.entropy_coef * entropy
+                + cfg.bounds_coef * bounds_loss)
+        kl = self._kl(batch["mean"], self._rollout_log_std, mean.detach(), self.policy.log_std.detach())
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+        self.optimizer.step()
+        self._adapt_lr(kl)
+        for key, v in (("loss/policy", policy_loss), ("loss/value", value_loss), ("loss/bounds", bounds_loss),
+                       ("entropy", entropy), ("kl", kl), ("clip_fraction", ((ratio - 1).abs() > cfg.clip).float().mean())):
+          sums[key] += float(v.detach()) if isinstance(v, torch.Tensor) else v
+        count += 1
+    return {k: v / count for k, v in sums.items()} | {"learning_rate": self.learning_rate}
+
+  def begin_rollout(self) -> None:
+    """Remember the log-std the rollout samples with (for the KL against it)."""
+    self._rollout_log_std = self.policy.log_std.detach().clone()
+
+  @staticmethod
+  def _kl(old_mean, old_log_std, new_mean, new_log_std) -> float:
+    """Mean KL(old || new) between diagonal Gaussians."""
+    old_var, new_var = (2 * old_log_std).exp(), (2 * new_log_std).exp()
+    kl = (new_log_std - old_log_std + (old_var + (old_mean - new_mean).square()) / (2.0 * new_var) - 0.5).sum(-1)
+    return float(kl.mean())
+
+  def linear_lr(self, iteration: int, total: int) -> None:
+    if self.cfg.lr_schedule == "linear":
+      self.set_lr(self.cfg.learning_rate * max(0.0, 1.0 - iteration / max(total, 1)))
+
+  def state_dict(self) -> dict:
+    out = {"optimizer": self.optimizer.state_dict(), "learning_rate": self.learning_rate}
+    if self.value_norm is not None:
+      out["value_norm"] = self.value_norm.state_dict()
+    return out
+
+  def load_state_dict(self, state: dict) -> None:
+    self.optimizer.load_state_dict(state["optimizer"])
+    self.set_lr(state["learning_rate"])
+    if self.value_norm is not None:
+      self.value_norm.load_state_dict(state["value_norm"])
+

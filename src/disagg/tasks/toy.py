@@ -1,0 +1,143 @@
+"""Pure-PyTorch toy tasks for tests and smoke runs; they speak the env-group interface directly.
+
+`Disagg-Toy-Memory`: a cue of +-1 is shown at the first step only; at the last step of the episode the
+policy must output it (reward -(a0 - cue)^2 there, 0 elsewhere). A memoryless policy at best scores -1 per
+episode; the LSTM can score ~0.
+`Disagg-Toy-PixelReach`: a target marked in a small depth image (uint16 mm, like the grasp camera) must
+be pointed at (reward -|a - target| each step); proprio carries no hint. An image-blind policy at best
+scores about -0.77 per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from disagg.envs.spec import EnvSpec, ObsSpec, StepBatch
+
+
+@dataclass
+class ToyCfg:
+  """Knobs of the toy tasks."""
+
+  memory_length: int = 6
+  """Steps of a Memory episode (the cue at step 0, the answer at the last)."""
+  pixel_size: int = 16
+  """Side of the PixelReach image [px]."""
+  pixel_episode_length: int = 8
+  """Steps of a PixelReach episode (one target per episode)."""
+  near_mm: int = 500
+  """Depth of the PixelReach target [mm]."""
+  far_mm: int = 1300
+  """Depth of the PixelReach background [mm]."""
+
+
+class _ToyEnvs:
+  """Shared bookkeeping: time step, running return, seeded generator, exact state for checkpoints."""
+
+  def __init__(self, num_envs: int, episode_length: int, device: str, seed: int) -> None:
+    if num_envs < 1:
+      raise ValueError(f"--num-envs {num_envs}: must be >= 1")
+    self.num_envs, self.episode_length = num_envs, episode_length
+    self.device = torch.device(device)
+    self.generator = torch.Generator(device=self.device).manual_seed(seed)
+    self.t = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+    self.ret = torch.zeros(num_envs, device=self.device)
+
+  def _new_episodes(self, mask: torch.Tensor) -> None:
+    raise NotImplementedError
+
+  def _observe(self) -> dict[str, torch.Tensor]:
+    raise NotImplementedError
+
+  def _reward(self, actions: torch.Tensor) -> torch.Tensor:
+    raise NotImplementedError
+
+  def reset(self) -> dict[str, torch.Tensor]:
+    self.t.zero_()
+    self.ret.zero_()
+    self._new_episodes(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
+    return self._observe()
+
+  def step(self, actions: torch.Tensor) -> StepBatch:
+    reward = self._reward(actions.to(self.device))
+    self.t += 1
+    self.ret += reward
+    truncated = self.t >= self.episode_length
+    episode_return, episode_length = self.ret.clone(), self.t.clone()
+    self.t[truncated] = 0
+    self.ret[truncated] = 0.0
+    self._new_episodes(truncated)
+    terminated = torch.zeros_like(truncated)
+    return StepBatch(obs=self._observe(), reward=reward, terminated=terminated, truncated=truncated,
+                     episode_return=episode_return, episode_length=episode_length,
+                     episode_success=torch.zeros_like(truncated))
+
+  def state_dict(self) -> dict:
+    return {k: v.clone() for k, v in vars(self).items() if isinstance(v, torch.Tensor)} | {
+      "generator": self.generator.get_state()}
+
+  def load_state_dict(self, state: dict) -> None:
+    self.generator.set_state(state["generator"])
+    for k, v in state.items():
+      if k != "generator":
+        getattr(self, k).copy_(v)
+
+  def close(self) -> None:
+    pass
+
+
+class MemoryEnvs(_ToyEnvs):
+  def __init__(self, num_envs: int, device: str = "cpu", seed: int = 0, cfg: ToyCfg | None = None) -> None:
+    cfg = cfg or ToyCfg()
+    super().__init__(num_envs, cfg.memory_length, device, seed)
+    self.cue = torch.zeros(num_envs, device=self.device)
+    self.spec = EnvSpec(obs=(ObsSpec("proprio", (2,), "float32"), ObsSpec("privileged", (2,), "float32")),
+                        action_dim=1, num_envs=num_envs, episode_length=cfg.memory_length)
+
+  def _new_episodes(self, mask):
+    signs = torch.randint(0, 2, (self.num_envs,), generator=self.generator, device=self.device) * 2 - 1
+    self.cue = torch.where(mask, signs.float(), self.cue)
+
+  def _observe(self):
+    phase = self.t.float() / self.episode_length
+    shown = torch.where(self.t == 0, self.cue, torch.zeros_like(self.cue))
+    return {"proprio": torch.stack([shown, phase], dim=-1),  # [N, 2] float32
+            "privileged": torch.stack([self.cue, phase], dim=-1)}
+
+  def _reward(self, actions):
+    last = self.t == self.episode_length - 1
+    return torch.where(last, -(actions[:, 0] - self.cue).square(), torch.zeros_like(self.cue))
+
+
+class PixelReachEnvs(_ToyEnvs):
+  def __init__(self, num_envs: int, device: str = "cpu", seed: int = 0, cfg: ToyCfg | None = None) -> None:
+    self.cfg = cfg = cfg or ToyCfg()
+    super().__init__(num_envs, cfg.pixel_episode_length, device, seed)
+    self.target = torch.zeros(num_envs, 2, device=self.device)
+    s = cfg.pixel_size
+    self.spec = EnvSpec(obs=(ObsSpec("proprio", (1,), "float32"), ObsSpec("privileged", (2,), "float32"),
+                             ObsSpec("depth", (1, s, s), "uint16")),
+                        action_dim=2, num_envs=num_envs, episode_length=cfg.pixel_episode_length)
+    coords = (torch.arange(s, device=self.device).float() + 0.5) / s * 2 - 1
+    self.grid_y, self.grid_x = torch.meshgrid(coords, coords, indexing="ij")
+
+  def _new_episodes(self, mask):
+    fresh = torch.rand(self.num_envs, 2, generator=self.generator, device=self.device) * 1.6 - 0.8
+    self.target = torch.where(mask.unsqueeze(-1), fresh, self.target)
+
+  def _observe(self):
+    s = self.cfg.pixel_size
+    dist = torch.hypot(self.grid_x - self.target[:, 0, None, None], self.grid_y - self.target[:, 1, None, None])
+    blob = dist < 2.5 / s
+    depth = torch.where(blob, self.cfg.near_mm, self.cfg.far_mm).to(torch.uint16)  # [N, S, S]
+    return {"proprio": torch.zeros(self.num_envs, 1, device=self.device),
+            "privileged": self.target.clone(), "depth": depth.unsqueeze(1)}
+
+  def _reward(self, actions):
+    return -(actions - self.target).norm(dim=-1)
+
+
+TOY_TASKS = {"Disagg-Toy-Memory": MemoryEnvs, "Disagg-Toy-PixelReach": PixelReachEnvs}
+"""Toy task name -> env-group class."""
