@@ -36,8 +36,10 @@ class TaskSelect:
 
   def resolved_task_cfg(self) -> GraspTaskCfg | None:
     """The grasp-task config with the top-level overrides applied (None for other tasks); checks them."""
+    from disagg.envs.factory import check_task
     from disagg.tasks import GRASP_TASKS, task_cfg
 
+    check_task(self.task)
     if self.num_envs < 1:
       raise ValueError(f"--num-envs {self.num_envs}: must be >= 1")
     if self.task not in GRASP_TASKS:

@@ -5,31 +5,38 @@ from __future__ import annotations
 from disagg.envs.local import LocalEnvs
 
 
-def is_toy(task: str) -> bool:
+def known_tasks() -> list[str]:
+  """Every task name `make_env_group` accepts."""
+  from mjlab.tasks.registry import list_tasks
+
+  from disagg.tasks import GRASP_TASKS
   from disagg.tasks.toy import TOY_TASKS
 
-  return task in TOY_TASKS
+  return [*GRASP_TASKS, *TOY_TASKS, *(t for t in list_tasks() if t not in GRASP_TASKS)]
+
+
+def check_task(task: str) -> None:
+  if task not in known_tasks():
+    raise ValueError(f"--task {task}: unknown; must be one of {', '.join(known_tasks())}")
 
 
 def make_env_group(task: str, num_envs: int, device: str, seed: int, task_cfg=None, play: bool = False):
   """An env group (`spec`, `reset()`, `step()`) for `task` with `num_envs` envs on `device`."""
-  from mjlab.tasks.registry import list_tasks, load_env_cfg
+  from mjlab.tasks.registry import load_env_cfg
 
   from disagg.tasks import GRASP_TASKS, make_env
   from disagg.tasks.toy import TOY_TASKS
 
+  check_task(task)
   if task in TOY_TASKS:
     return TOY_TASKS[task](num_envs, device=device, seed=seed)
   if task in GRASP_TASKS:
     return LocalEnvs(make_env(task, num_envs, device=device, cfg=task_cfg, play=play, seed=seed))
-  if task in list_tasks():
-    from mjlab.envs import ManagerBasedRlEnv
+  from mjlab.envs import ManagerBasedRlEnv
 
-    if num_envs < 1:
-      raise ValueError(f"--num-envs {num_envs}: must be >= 1")
-    env_cfg = load_env_cfg(task, play=play)
-    env_cfg.scene.num_envs = num_envs
-    env_cfg.seed = seed
-    return LocalEnvs(ManagerBasedRlEnv(env_cfg, device=device))
-  known = [*GRASP_TASKS, *TOY_TASKS, *(t for t in list_tasks() if t not in GRASP_TASKS)]
-  raise ValueError(f"--task {task}: unknown; must be one of {', '.join(known)}")
+  if num_envs < 1:
+    raise ValueError(f"--num-envs {num_envs}: must be >= 1")
+  env_cfg = load_env_cfg(task, play=play)
+  env_cfg.scene.num_envs = num_envs
+  env_cfg.seed = seed
+  return LocalEnvs(ManagerBasedRlEnv(env_cfg, device=device))

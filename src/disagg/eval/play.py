@@ -28,46 +28,78 @@ def resolve_device(device: str) -> str:
 def _pictures(env, obs, kind: str, near: float, far: float, worlds: int) -> list[np.ndarray]:
   """One [H, W, 3] uint8 picture per world for the first `worlds` worlds."""
   if kind == "depth":
-    depth = obs["depth"]["depth"][:worlds, 0].cpu().numpy()  # [W, H, W] uint16
+    depth = obs["depth"][:worlds, 0].cpu().numpy()  # [W, H, W] uint16
     return [fr.depth_to_rgb(d, near, far) for d in depth]
   if kind == "stereo_rgb":
-    pairs = obs["stereo_rgb"]["stereo_rgb"][:worlds].cpu().numpy()  # [W, 2, 3, H, W] uint8
+    pairs = obs["stereo_rgb"][:worlds].cpu().numpy()  # [W, 2, 3, H, W] uint8
     return [np.concatenate([fr.chw_to_hwc(p[0]), fr.chw_to_hwc(p[1])], axis=1) for p in pairs]
   rgb = env.scene[VIEWER_CAMERA].data.rgb[:worlds].cpu().numpy()  # [W, H, W, 3] uint8
   return list(rgb)
 
 
+class _Actor:
+  """Where play's actions come from: zeros, uniform noise, or a checkpoint's policy (its mean)."""
+
+  def __init__(self, cfg: PlayCfg, envs) -> None:
+    self.cfg, self.envs = cfg, envs
+    self.generator = torch.Generator(device=envs.device).manual_seed(cfg.seed)
+    self.policy = None
+    if cfg.checkpoint is not None:
+      from disagg.rl.train import load_policy
+
+      self.policy = load_policy(cfg.checkpoint, envs, envs.device)
+      self.state = self.policy.initial_state(cfg.num_envs, envs.device)
+      self.starts = torch.ones(cfg.num_envs, dtype=torch.bool, device=envs.device)
+
+  @torch.no_grad()
+  def __call__(self, obs) -> torch.Tensor:
+    n, dim = self.cfg.num_envs, self.envs.spec.action_dim
+    if self.policy is not None:
+      mean, _, self.state = self.policy.act(obs, self.state, self.starts)
+      return mean.clamp(-1.0, 1.0)
+    if self.cfg.actions == "zero":
+      return torch.zeros(n, dim, device=self.envs.device)
+    return torch.rand(n, dim, device=self.envs.device, generator=self.generator) * 2 - 1
+
+  def observe(self, batch) -> None:
+    if self.policy is not None:
+      self.starts = batch.done
+
+
 def run_play(cfg: PlayCfg) -> dict[str, float]:
   """Run the play loop; returns the measured figures (also printed)."""
+  from disagg.envs import LocalEnvs
   from disagg.tasks import make_env
 
   task = cfg.resolved_task_cfg()
+  if task is None:
+    raise ValueError(f"--task {cfg.task}: play runs the grasp tasks")
   if cfg.steps < 1:
     raise ValueError(f"--steps {cfg.steps}: must be >= 1")
+  if cfg.checkpoint is not None and not Path(cfg.checkpoint).is_file():
+    raise ValueError(f"--checkpoint {cfg.checkpoint}: no such checkpoint")
   task.viewer_camera = task.kind == "state"
   device = resolve_device(cfg.device)
   print(f"[disagg] building {cfg.num_envs} worlds of {cfg.task} on {device} (MuJoCo Warp compiles its "
         "kernels on first use, then caches them)", flush=True)
   env = make_env(cfg.task, cfg.num_envs, device=device, cfg=task, play=True, seed=cfg.seed)
-  generator = torch.Generator(device=env.device).manual_seed(cfg.seed)
+  envs = LocalEnvs(env)
+  actor = _Actor(cfg, envs)
   worlds = min(cfg.grid_worlds, cfg.num_envs)
   near, far = task.camera.near, task.camera.far
   every = max(1, round(1.0 / (env.step_dt * cfg.video_fps)))
   scale = max(1, 240 // task.camera.size[1])
 
-  obs, _ = env.reset()
-  action_dim = env.action_manager.total_action_dim
-  video, successes = [], 0.0
+  obs = envs.reset()
+  video, succeeded = [], torch.zeros(cfg.num_envs, dtype=torch.bool, device=envs.device)
   start, warm_steps = None, 0
   for step in tqdm(range(cfg.steps), desc=f"play {cfg.task}", unit="step", dynamic_ncols=True):
     if step == 1:  # the first step compiles kernels; time from the second one
       start, warm_steps = time.perf_counter(), 0
-    if cfg.actions == "zero":
-      action = torch.zeros(cfg.num_envs, action_dim, device=env.device)
-    else:
-      action = torch.rand(cfg.num_envs, action_dim, device=env.device, generator=generator) * 2 - 1
-    obs, _, _, _, extras = env.step(action)
-    successes += float(extras["success"].float().mean())
+    batch = envs.step(actor(obs))
+    actor.observe(batch)
+    obs = batch.obs
+    succeeded |= batch.episode_success
     warm_steps += 1
     if step % every == 0:
       video.append(fr.upscale(_pictures(env, obs, task.kind, near, far, 1)[0], scale))
@@ -81,8 +113,12 @@ def run_play(cfg: PlayCfg) -> dict[str, float]:
   tiles = [fr.upscale(p, scale) for p in _pictures(env, obs, task.kind, near, far, worlds)]
   fr.write_png(out / "frames.png", fr.grid(tiles, columns=min(4, worlds)))
   fr.write_video(out / "video.mp4", video, fps=cfg.video_fps)
-  figures = {"env_steps_per_s": steps_per_s, "success_rate": successes / cfg.steps}
-  print(f"[disagg] {cfg.task}: {cfg.num_envs} envs on {device}, {steps_per_s:,.1f} env-steps/s "
-        f"(excluding the first step), mean success {figures['success_rate']:.3f}")
+  # Play episodes are endless: success is the fraction of worlds whose object reached the goal.
+  success_rate = float(succeeded.float().mean())
+  figures = {"env_steps_per_s": steps_per_s, "success_rate": success_rate}
+  source = f"policy {cfg.checkpoint}" if cfg.checkpoint else f"{cfg.actions} actions"
+  print(f"[disagg] {cfg.task}: {cfg.num_envs} envs on {device}, {source}, {steps_per_s:,.1f} env-steps/s "
+        f"(excluding the first step), success rate {success_rate:.3f} (object within the goal threshold "
+        f"at least once in {cfg.steps} steps)")
   print(f"[disagg] wrote {out / 'frames.png'} and {out / 'video.mp4'}")
   return figures

@@ -74,21 +74,24 @@ class _ToyEnvs:
                      episode_return=episode_return, episode_length=episode_length,
                      episode_success=torch.zeros_like(truncated))
 
+  STATE = ("t", "ret")
+  """Attributes that change while the envs run (with the generator: all a checkpoint needs)."""
+
   def state_dict(self) -> dict:
-    return {k: v.clone() for k, v in vars(self).items() if isinstance(v, torch.Tensor)} | {
-      "generator": self.generator.get_state()}
+    return {k: getattr(self, k).clone() for k in self.STATE} | {"generator": self.generator.get_state()}
 
   def load_state_dict(self, state: dict) -> None:
     self.generator.set_state(state["generator"])
-    for k, v in state.items():
-      if k != "generator":
-        getattr(self, k).copy_(v)
+    for k in self.STATE:
+      getattr(self, k).copy_(state[k])
 
   def close(self) -> None:
     pass
 
 
 class MemoryEnvs(_ToyEnvs):
+  STATE = (*_ToyEnvs.STATE, "cue")
+
   def __init__(self, num_envs: int, device: str = "cpu", seed: int = 0, cfg: ToyCfg | None = None) -> None:
     cfg = cfg or ToyCfg()
     super().__init__(num_envs, cfg.memory_length, device, seed)
@@ -98,7 +101,7 @@ class MemoryEnvs(_ToyEnvs):
 
   def _new_episodes(self, mask):
     signs = torch.randint(0, 2, (self.num_envs,), generator=self.generator, device=self.device) * 2 - 1
-    self.cue = torch.where(mask, signs.float(), self.cue)
+    self.cue.copy_(torch.where(mask, signs.float(), self.cue))
 
   def _observe(self):
     phase = self.t.float() / self.episode_length
@@ -112,6 +115,8 @@ class MemoryEnvs(_ToyEnvs):
 
 
 class PixelReachEnvs(_ToyEnvs):
+  STATE = (*_ToyEnvs.STATE, "target")
+
   def __init__(self, num_envs: int, device: str = "cpu", seed: int = 0, cfg: ToyCfg | None = None) -> None:
     self.cfg = cfg = cfg or ToyCfg()
     super().__init__(num_envs, cfg.pixel_episode_length, device, seed)
@@ -125,7 +130,7 @@ class PixelReachEnvs(_ToyEnvs):
 
   def _new_episodes(self, mask):
     fresh = torch.rand(self.num_envs, 2, generator=self.generator, device=self.device) * 1.6 - 0.8
-    self.target = torch.where(mask.unsqueeze(-1), fresh, self.target)
+    self.target.copy_(torch.where(mask.unsqueeze(-1), fresh, self.target))
 
   def _observe(self):
     s = self.cfg.pixel_size

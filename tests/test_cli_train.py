@@ -1,0 +1,57 @@
+"""`disagg train` on the depth grasp task writes checkpoints and TensorBoard scalars, resumes, and plays."""
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from disagg.cli import main
+
+DEPTH = "Disagg-Grasp-KukaAllegro-Depth"
+# The paper's network sizes; one PPO pass per iteration keeps this CPU test short.
+QUICK = ["--learner.ppo.epochs", "1", "--learner.ppo.num-minibatches", "1"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+  log_dir = tmp_path_factory.mktemp("train")
+  code = main(["train", "--task", DEPTH, "--num-envs", "8", "--iterations", "2", "--resolution", "80x60",
+               "--device", "cpu", "--seed", "1", "--log-dir", str(log_dir), *QUICK])
+  assert code == 0
+  return log_dir
+
+
+def test_train_writes_checkpoints_and_event_files(run):
+  assert (run / "model_2.pt").is_file() and (run / "last.pt").is_file()
+  state = torch.load(run / "last.pt", weights_only=False)
+  assert state["iteration"] == 2
+  assert {"policy", "ppo", "rng", "carry", "curriculum", "config"} <= set(state)
+  assert state["config"]["model"]["actor_rnn_hidden"] == 1024
+  events = EventAccumulator(str(run))
+  events.Reload()
+  tags = set(events.Tags()["scalars"])
+  for tag in ("loss/policy", "loss/value", "kl", "learning_rate", "entropy", "perf/env_steps_per_s",
+              "perf/learner_memory_bytes", "reward_terms/reach", "reward_terms/lift"):
+    assert tag in tags, tag
+  assert [e.step for e in events.Scalars("kl")] == [1, 2]
+
+
+def test_train_resumes_from_its_last_checkpoint(run, capsys):
+  code = main(["train", "--task", DEPTH, "--num-envs", "8", "--iterations", "3", "--resolution", "80x60",
+               "--device", "cpu", "--seed", "1", "--log-dir", str(run), "--resume", str(run / "last.pt"), *QUICK])
+  assert code == 0
+  assert "resumed" in capsys.readouterr().out
+  assert torch.load(run / "last.pt", weights_only=False)["iteration"] == 3
+
+
+def test_play_runs_a_checkpoint_and_reports_success(run, tmp_path, capsys):
+  out = tmp_path / "play"
+  code = main(["play", "--task", DEPTH, "--num-envs", "8", "--steps", "3", "--resolution", "80x60",
+               "--device", "cpu", "--checkpoint", str(run / "model_2.pt"), "--out", str(out)])
+  assert code == 0
+  assert "success rate" in capsys.readouterr().out
+  assert (out / "video.mp4").stat().st_size > 0
+
+
+def test_missing_checkpoint_is_refused(tmp_path, capsys):
+  assert main(["train", "--task", DEPTH, "--resume", str(tmp_path / "nope.pt")]) == 2
+  assert "no such checkpoint" in capsys.readouterr().err
