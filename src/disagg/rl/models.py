@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.utils.checkpoint
 from torch import nn
 
 from disagg.envs.spec import EnvSpec, ObsSpec
@@ -55,6 +56,10 @@ class ModelCfg:
   """Depth mapped to 1 [mm]."""
   bf16_encoder: bool = False
   """Run the image encoder under bf16 autocast."""
+  recompute_encoder: bool = True
+  """Recompute the image encoder's activations in the backward pass instead of keeping them: they dominate a
+  vision mini-batch's memory (about 25 MiB per env at 160x120 over a 16-step horizon) and cost one extra
+  encoder forward."""
 
 
 def mlp(sizes: list[int], activation=nn.ELU, last_activation: bool = True) -> nn.Sequential:
@@ -93,13 +98,18 @@ class ImageEncoder(nn.Module):
       return x.float() / 255.0
     return x.float()
 
-  def forward(self, x: torch.Tensor) -> torch.Tensor:
+  def _encode(self, x: torch.Tensor) -> torch.Tensor:
     x = self.to_float(x)
     if x.dim() == 5:  # stereo views stacked as channels
       x = x.flatten(1, 2)
     with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16_encoder):
       out = self.head(self.convs(x).flatten(1))
     return out.float()
+
+  def forward(self, x: torch.Tensor) -> torch.Tensor:
+    if self.cfg.recompute_encoder and torch.is_grad_enabled():
+      return torch.utils.checkpoint.checkpoint(self._encode, x, use_reentrant=False)
+    return self._encode(x)
 
 
 class RecurrentCore(nn.Module):

@@ -1,0 +1,130 @@
+"""disagg's PPO against mjlab's own rsl_rl trainer on Mjlab-Cartpole-Swingup (state, CPU).
+
+Same env-step budget (num_envs x horizon x iterations), same networks (MLP actor and critic of mjlab's
+cartpole config, (64, 64) ELU) and the same PPO settings where both have them (mjlab's cartpole config);
+3 seeds each. Each final policy is then run deterministically for one full episode on fresh envs; the
+table gives the mean episode return and the wall-clock per training iteration.
+
+  python benchmarks/vs_rsl_rl.py --num-envs 256 --iterations 100 --seeds 0 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import tempfile
+import time
+from dataclasses import asdict
+
+import torch
+
+TASK = "Mjlab-Cartpole-Swingup"
+
+
+def _env(num_envs: int, seed: int, device: str):
+  from mjlab.envs import ManagerBasedRlEnv
+  from mjlab.tasks.registry import load_env_cfg
+
+  cfg = load_env_cfg(TASK)
+  cfg.scene.num_envs, cfg.seed = num_envs, seed
+  return ManagerBasedRlEnv(cfg, device=device)
+
+
+@torch.no_grad()
+def evaluate(act, num_envs: int, seed: int, device: str) -> float:
+  """Mean return of one full episode per env under the deterministic policy `act(obs dict) -> actions`."""
+  from disagg.envs import LocalEnvs
+
+  envs = LocalEnvs(_env(num_envs, seed, device))
+  obs, total = envs.reset(), torch.zeros(num_envs)
+  alive = torch.ones(num_envs, dtype=torch.bool)
+  for _ in range(envs.spec.episode_length):
+    batch = envs.step(act(obs))
+    total += batch.reward.cpu() * alive
+    alive &= ~batch.done.cpu()
+    obs = batch.obs
+  envs.close()
+  return float(total.mean())
+
+
+def run_rsl_rl(args, seed: int) -> tuple[float, float]:
+  from mjlab.rl import MjlabOnPolicyRunner, RslRlVecEnvWrapper
+  from mjlab.tasks.registry import load_rl_cfg
+  from tensordict import TensorDict
+
+  rl_cfg = load_rl_cfg(TASK)
+  rl_cfg.seed, rl_cfg.num_steps_per_env, rl_cfg.logger = seed, args.horizon, "tensorboard"
+  env = RslRlVecEnvWrapper(_env(args.num_envs, seed, args.device), clip_actions=rl_cfg.clip_actions)
+  with tempfile.TemporaryDirectory() as log_dir:
+    runner = MjlabOnPolicyRunner(env, asdict(rl_cfg), log_dir, args.device)
+    start = time.perf_counter()
+    runner.learn(num_learning_iterations=args.iterations)
+    per_iteration = (time.perf_counter() - start) / args.iterations
+  policy = runner.get_inference_policy(device=args.device)
+  env.close()
+  ret = evaluate(lambda obs: policy(TensorDict(obs, batch_size=[args.eval_envs])), args.eval_envs, 10_000 + seed,
+                 args.device)
+  return ret, per_iteration
+
+
+def run_disagg(args, seed: int) -> tuple[float, float]:
+  from mjlab.tasks.registry import load_rl_cfg
+
+  from disagg.envs.factory import make_env_group
+  from disagg.rl import Learner, LearnerCfg, ModelCfg, PPOCfg
+
+  ref = load_rl_cfg(TASK)
+  alg, hidden = ref.algorithm, tuple(ref.actor.hidden_dims)
+  ppo = PPOCfg(horizon=args.horizon, seq_len=args.horizon, epochs=alg.num_learning_epochs,
+               num_minibatches=alg.num_mini_batches, clip=alg.clip_param, gamma=alg.gamma, lam=alg.lam,
+               entropy_coef=alg.entropy_coef, value_coef=2.0 * alg.value_loss_coef, bounds_coef=0.0,
+               learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm)
+  model = ModelCfg(actor_rnn_hidden=0, actor_mlp=hidden, critic_rnn_hidden=0, critic_mlp=tuple(ref.critic.hidden_dims),
+                   init_log_std=0.0)
+  envs = make_env_group(TASK, args.num_envs, args.device, seed)
+  learner = Learner(envs, LearnerCfg(ppo=ppo, model=model), args.device, seed=seed)
+  start = time.perf_counter()
+  for _ in range(args.iterations):
+    learner.iterate(args.iterations)
+  per_iteration = (time.perf_counter() - start) / args.iterations
+  envs.close()
+  policy = learner.policy.eval()
+  state = policy.initial_state(args.eval_envs, args.device)
+  starts = torch.zeros(args.eval_envs, dtype=torch.bool, device=args.device)
+  ret = evaluate(lambda obs: policy.act(obs, state, starts)[0], args.eval_envs, 10_000 + seed, args.device)
+  return ret, per_iteration
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--num-envs", type=int, default=256)
+  parser.add_argument("--horizon", type=int, default=24, help="steps per env per iteration (mjlab's default)")
+  parser.add_argument("--iterations", type=int, default=100)
+  parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+  parser.add_argument("--eval-envs", type=int, default=64)
+  parser.add_argument("--device", default="cpu")
+  args = parser.parse_args()
+  rows = {"disagg PPO": run_disagg, "rsl_rl (mjlab)": run_rsl_rl}
+  results = {}
+  for name, run in rows.items():
+    results[name] = []
+    for seed in args.seeds:
+      ret, per_it = run(args, seed)
+      results[name].append((ret, per_it))
+      print(f"  {name} seed {seed}: return {ret:.2f}, {per_it:.3f} s/iteration", flush=True)
+  budget = args.num_envs * args.horizon * args.iterations
+  print(f"\n{TASK} on {args.device} ({platform.machine()}, {os.cpu_count()} cores): {args.num_envs} envs x "
+        f"{args.horizon} steps x {args.iterations} iterations = {budget:,} env steps, seeds {args.seeds}")
+  print("| learner | final return (mean +- std over seeds) | per seed | s / iteration |")
+  print("|---|---|---|---|")
+  for name, values in results.items():
+    returns = [r for r, _ in values]
+    spread = statistics.stdev(returns) if len(returns) > 1 else 0.0
+    print(f"| {name} | {statistics.mean(returns):.2f} +- {spread:.2f} | "
+          f"{', '.join(f'{r:.1f}' for r in returns)} | {statistics.mean(p for _, p in values):.3f} |")
+
+
+if __name__ == "__main__":
+  main()
