@@ -5,7 +5,7 @@ cartpole config, (64, 64) ELU) and the same PPO settings where both have them (m
 3 seeds each. Each final policy is then run deterministically for one full episode on fresh envs; the
 table gives the mean episode return and the wall-clock per training iteration.
 
-  python benchmarks/vs_rsl_rl.py --num-envs 256 --iterations 100 --seeds 0 1 2
+  python benchmarks/vs_rsl_rl.py --num-envs 256 --horizon 32 --iterations 120 --seeds 0 1 2
 """
 
 from __future__ import annotations
@@ -80,7 +80,8 @@ def run_disagg(args, seed: int) -> tuple[float, float]:
   ppo = PPOCfg(horizon=args.horizon, seq_len=args.horizon, epochs=alg.num_learning_epochs,
                num_minibatches=alg.num_mini_batches, clip=alg.clip_param, gamma=alg.gamma, lam=alg.lam,
                entropy_coef=alg.entropy_coef, value_coef=2.0 * alg.value_loss_coef, bounds_coef=0.0,
-               learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm)
+               learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm,
+               clip_actions=ref.clip_actions or 0.0)
   model = ModelCfg(actor_rnn_hidden=0, actor_mlp=hidden, critic_rnn_hidden=0, critic_mlp=tuple(ref.critic.hidden_dims),
                    init_log_std=0.0)
   envs = make_env_group(TASK, args.num_envs, args.device, seed)
@@ -100,13 +101,15 @@ def run_disagg(args, seed: int) -> tuple[float, float]:
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--num-envs", type=int, default=256)
-  parser.add_argument("--horizon", type=int, default=24, help="steps per env per iteration (mjlab's default)")
-  parser.add_argument("--iterations", type=int, default=100)
+  parser.add_argument("--horizon", type=int, default=32, help="steps per env per iteration (mjlab cartpole config)")
+  parser.add_argument("--iterations", type=int, default=120)
   parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
   parser.add_argument("--eval-envs", type=int, default=64)
   parser.add_argument("--device", default="cpu")
+  parser.add_argument("--learners", nargs="+", default=["disagg", "rsl_rl"], choices=["disagg", "rsl_rl"])
   args = parser.parse_args()
-  rows = {"disagg PPO": run_disagg, "rsl_rl (mjlab)": run_rsl_rl}
+  rows = {name: run for name, run in (("disagg PPO", run_disagg), ("rsl_rl (mjlab)", run_rsl_rl))
+          if name.split()[0] in args.learners}
   results = {}
   for name, run in rows.items():
     results[name] = []

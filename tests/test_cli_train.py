@@ -55,3 +55,31 @@ def test_play_runs_a_checkpoint_and_reports_success(run, tmp_path, capsys):
 def test_missing_checkpoint_is_refused(tmp_path, capsys):
   assert main(["train", "--task", DEPTH, "--resume", str(tmp_path / "nope.pt")]) == 2
   assert "no such checkpoint" in capsys.readouterr().err
+
+
+def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path):
+  import os
+  import signal
+  import subprocess
+  import sys
+  import time
+
+  log_dir = tmp_path / "interrupted"
+  cmd = [sys.executable, "-m", "disagg.cli", "train", "--task", "Disagg-Toy-Memory", "--num-envs", "32",
+         "--iterations", "100000", "--device", "cpu", "--log-dir", str(log_dir),
+         "--learner.model.actor-rnn-hidden", "32", "--learner.model.critic-rnn-hidden", "32"]
+  proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  deadline = time.time() + 120
+  while not list(log_dir.glob("events.out.tfevents.*")) and time.time() < deadline:
+    time.sleep(0.5)
+  time.sleep(3.0)  # let a few iterations run
+  proc.send_signal(signal.SIGINT)
+  _, err = proc.communicate(timeout=60)
+  assert proc.returncode == 130, err[-2000:]
+  assert "interrupted: saved" in err
+  state = torch.load(log_dir / "last.pt", weights_only=False)
+  assert state["iteration"] >= 1
+  resumed = subprocess.run([*cmd[:9], str(state["iteration"] + 1), *cmd[10:], "--resume", str(log_dir / "last.pt")],
+                           capture_output=True, text=True, timeout=120, env=os.environ)
+  assert resumed.returncode == 0, resumed.stderr[-2000:]
+  assert torch.load(log_dir / "last.pt", weights_only=False)["iteration"] == state["iteration"] + 1

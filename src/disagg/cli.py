@@ -22,16 +22,32 @@ def _quiet_warp() -> None:
     warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
 
 
-def play(cfg: PlayCfg) -> None:
+def play(cfg: PlayCfg, argv: list[str]) -> int:
   from disagg.eval.play import run_play
 
   run_play(cfg)
+  return 0
 
 
-def train(cfg: TrainCfg) -> None:
-  from disagg.rl.train import run_train
+def train(cfg: TrainCfg, argv: list[str]) -> int:
+  """One process, or (under torchrun / our launcher) one rank, or the launcher of every local rank."""
+  from disagg.rl.train import TrainingFault, check_train_cfg, run_train
 
-  run_train(cfg)
+  if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
+    from disagg.runtime.run import run_rank
+
+    return run_rank(cfg)
+  check_train_cfg(cfg)
+  if cfg.topology().world_size > 1:
+    from disagg.runtime.launch import launch_local
+
+    return launch_local(argv, cfg)
+  try:
+    run_train(cfg)
+  except TrainingFault as err:
+    print(f"disagg train: {err}", file=sys.stderr)
+    return 3
+  return 0
 
 
 COMMANDS = {"train": (TrainCfg, train), "play": (PlayCfg, play)}
@@ -53,13 +69,12 @@ def main(argv: list[str] | None = None) -> int:
   _quiet_warp()
   cfg = tyro.cli(cfg_type, args=argv[1:], prog=f"disagg {argv[0]}", config=mjlab.TYRO_FLAGS)
   try:
-    run(cfg)
+    return run(cfg, argv[1:])
   except ValueError as err:
     print(f"disagg {argv[0]}: {err}", file=sys.stderr)
     return 2
   except KeyboardInterrupt:
     return 130
-  return 0
 
 
 if __name__ == "__main__":

@@ -20,14 +20,21 @@ def check_task(task: str) -> None:
     raise ValueError(f"--task {task}: unknown; must be one of {', '.join(known_tasks())}")
 
 
-def make_env_group(task: str, num_envs: int, device: str, seed: int, task_cfg=None, play: bool = False):
-  """An env group (`spec`, `reset()`, `step()`) for `task` with `num_envs` envs on `device`."""
+def make_env_group(task: str, num_envs: int, device: str, seed: int, task_cfg=None, play: bool = False,
+                   env_offset: int = 0):
+  """An env group (`spec`, `reset()`, `step()`) for `task` with `num_envs` envs on `device`.
+
+  `env_offset` is the index of its first env among all the run's envs (several simulator ranks): the
+  Memory toy uses it to stay identical under any split; the others take `seed + env_offset` as seed."""
   from mjlab.tasks.registry import load_env_cfg
 
   from disagg.tasks import GRASP_TASKS, make_env
   from disagg.tasks.toy import TOY_TASKS
 
   check_task(task)
+  if task == "Disagg-Toy-Memory":
+    return TOY_TASKS[task](num_envs, device=device, seed=seed, env_offset=env_offset)
+  seed = seed + env_offset
   if task in TOY_TASKS:
     return TOY_TASKS[task](num_envs, device=device, seed=seed)
   if task in GRASP_TASKS:

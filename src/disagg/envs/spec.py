@@ -16,6 +16,10 @@ IMAGE_DTYPES = ("uint16", "uint8")
 """Dtypes that mark an image group (never normalized, converted to float inside the model)."""
 
 
+class EnvGroupError(RuntimeError):
+  """An env group cannot go on (e.g. a remote simulator died); the message says which part and why."""
+
+
 @dataclass(frozen=True)
 class ObsSpec:
   """One observation group: name, per-env shape, dtype name."""

@@ -34,7 +34,7 @@ class LearnerCfg:
   """Observation groups the actor sees (default: proprio + every image group, or mjlab's 'actor')."""
   critic_groups: tuple[str, ...] | None = None
   """Observation groups the critic sees (default: proprio + privileged, or mjlab's 'critic')."""
-  save_interval: int = 50
+  save_interval: int = 20
   """Iterations between checkpoints (one is also written at the end and on Ctrl-C)."""
 
 
@@ -83,28 +83,39 @@ def _set_rng_state(state: dict, generator: torch.Generator) -> None:
 class Learner:
   """Owns the policy, the storage and PPO; drives an env group."""
 
-  def __init__(self, envs, cfg: LearnerCfg, device, seed: int = 0) -> None:
+  def __init__(self, envs, cfg: LearnerCfg, device, seed: int = 0, collective=None,
+               env_offset: int = 0, total_envs: int | None = None) -> None:
+    """Data-parallel learners pass their `collective` and where their envs sit among all learners' envs
+    (`env_offset`, `total_envs`): action noise is drawn for all envs and sliced, so any split of the envs
+    over learners samples the same noise."""
     self.envs, self.cfg, self.device = envs, cfg, torch.device(device)
+    self.collective = collective
+    self.env_offset = env_offset
+    self.total_envs = total_envs or envs.spec.num_envs
     spec = envs.spec
     torch.manual_seed(seed)
     images = tuple(s.name for s in spec.obs if s.is_image)
     actor, critic = default_groups(spec.names, images)
     self.policy = Policy(spec, cfg.model, cfg.actor_groups or actor, cfg.critic_groups or critic).to(self.device)
-    self.ppo = PPO(self.policy, cfg.ppo, self.device)
+    self.ppo = PPO(self.policy, cfg.ppo, self.device, collective)
     groups = tuple(dict.fromkeys((*self.policy.actor_groups, *self.policy.critic_groups)))
     cores = {"actor": self.policy.actor_core, "critic": self.policy.critic_core}
     self.storage = RolloutStorage(spec, groups, cfg.ppo.horizon, cfg.ppo.seq_len,
                                   {k: (c.layers, c.hidden) if c.lstm is not None else (0, 0) for k, c in cores.items()},
                                   self.device)
+    # Action noise and mini-batch shuffling draw from separate streams, so that how the envs are split
+    # over learners (which changes the shuffles) never changes the noise.
     self.generator = torch.Generator(device=self.device).manual_seed(seed)
+    self.shuffle_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
     self.iteration = 0
     self.obs = envs.reset()
     self.state = self.policy.initial_state(spec.num_envs, self.device)
     self.starts = torch.ones(spec.num_envs, dtype=torch.bool, device=self.device)
 
   def _sample(self, mean: torch.Tensor) -> torch.Tensor:
-    noise = torch.randn(mean.shape, generator=self.generator, device=mean.device)
-    return mean + noise * self.policy.log_std.exp()
+    n = mean.shape[0]
+    noise = torch.randn((self.total_envs, mean.shape[1]), generator=self.generator, device=mean.device)
+    return mean + noise[self.env_offset:self.env_offset + n] * self.policy.log_std.exp()
 
   @torch.no_grad()
   def rollout(self) -> dict[str, float]:
@@ -146,8 +157,8 @@ class Learner:
     stats = self.rollout()
     collect = time.perf_counter() - start
     self.ppo.linear_lr(self.iteration, total_iterations)
-    stats |= self.ppo.update(self.storage, self.generator)
-    self.policy.update_normalizers(self.storage.obs)
+    stats |= self.ppo.update(self.storage, self.shuffle_generator)
+    self.policy.update_normalizers(self.storage.obs, self.collective.sum if self.collective is not None else None)
     self.iteration += 1
     elapsed = time.perf_counter() - start
     steps = self.cfg.ppo.horizon * self.envs.spec.num_envs
@@ -168,6 +179,7 @@ class Learner:
     curriculum = self.envs.curriculum_state() if hasattr(self.envs, "curriculum_state") else {}
     return {"version": CHECKPOINT_VERSION, "iteration": self.iteration, "policy": self.policy.state_dict(),
             "ppo": self.ppo.state_dict(), "rng": _rng_state(self.generator),
+            "shuffle_rng": self.shuffle_generator.get_state(),
             "carry": {"obs": self.obs, "state": self.state, "starts": self.starts}, "env": env_state,
             "curriculum": curriculum, "spec": self.envs.spec.to_dict(),
             "groups": {"actor": self.policy.actor_groups, "critic": self.policy.critic_groups},
@@ -186,6 +198,7 @@ class Learner:
     self.policy.load_state_dict(state["policy"])
     self.ppo.load_state_dict(state["ppo"])
     _set_rng_state(state["rng"], self.generator)
+    self.shuffle_generator.set_state(state["shuffle_rng"])
     self.iteration = state["iteration"]
     if state["env"] is not None and hasattr(self.envs, "load_state_dict"):
       self.envs.load_state_dict(state["env"])

@@ -166,9 +166,9 @@ class Policy(nn.Module):
   def initial_state(self, n: int, device) -> dict[str, State]:
     return {"actor": self.actor_core.initial_state(n, device), "critic": self.critic_core.initial_state(n, device)}
 
-  def update_normalizers(self, obs: dict[str, torch.Tensor]) -> None:
+  def update_normalizers(self, obs: dict[str, torch.Tensor], reduce=None) -> None:
     for g, norm in self.norms.items():
-      norm.update(obs[g])
+      norm.update(obs[g], reduce)
 
   def _vector(self, obs: dict[str, torch.Tensor], groups) -> list[torch.Tensor]:
     return [self.norms[g](obs[g].flatten(1)).flatten(1) if g in self.norms else obs[g].flatten(1) for g in groups]

@@ -17,13 +17,18 @@ class RunningNorm(nn.Module):
     self.register_buffer("count", torch.tensor(0.0, dtype=torch.float64))
 
   @torch.no_grad()
-  def update(self, x: torch.Tensor) -> None:
-    """Fold a batch [B, *shape] into the statistics."""
+  def update(self, x: torch.Tensor, reduce=None) -> None:
+    """Fold a batch [B, *shape] into the statistics; `reduce` (a cross-rank sum) makes the batch global."""
     x = x.reshape(-1, *self.mean.shape).float()
-    n = x.shape[0]
-    if n == 0:
+    n = torch.tensor(float(x.shape[0]), device=x.device)
+    s1, s2 = x.sum(dim=0), x.square().sum(dim=0)
+    if reduce is not None:
+      n, s1, s2 = reduce(n), reduce(s1), reduce(s2)
+    if n.item() == 0:
       return
-    batch_mean, batch_var = x.mean(dim=0), x.var(dim=0, unbiased=False)
+    batch_mean = s1 / n
+    batch_var = (s2 / n - batch_mean.square()).clamp(min=0.0)
+    n = float(n.item())
     total = self.count + n
     delta = batch_mean - self.mean
     self.mean += delta * (n / total).float()

@@ -69,8 +69,9 @@ class PPOCfg:
 
 
 class PPO:
-  def __init__(self, policy: Policy, cfg: PPOCfg, device) -> None:
-    self.policy, self.cfg = policy, cfg
+  def __init__(self, policy: Policy, cfg: PPOCfg, device, collective=None) -> None:
+    """`collective`: data-parallel learners' all-reduce helpers (None for a single learner)."""
+    self.policy, self.cfg, self.collective = policy, cfg, collective
     self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
     self.value_norm = RunningNorm(()).to(device) if cfg.normalize_value else None
     self.learning_rate = cfg.learning_rate
@@ -118,11 +119,17 @@ class PPO:
 
   def update(self, storage: RolloutStorage, generator: torch.Generator) -> dict[str, float]:
     cfg = self.cfg
+    reduce = self.collective.sum if self.collective is not None else None
     if self.value_norm is not None:
-      self.value_norm.update(storage.returns)
-    advantages = storage.advantages
+      self.value_norm.update(storage.returns, reduce)
     if cfg.normalize_advantage:
-      storage.advantages.copy_((advantages - advantages.mean()) / (advantages.std() + 1e-8))
+      adv = storage.advantages
+      n, s1, s2 = torch.tensor(float(adv.numel())), adv.sum(), adv.square().sum()
+      if reduce is not None:
+        n, s1, s2 = reduce(n), reduce(s1), reduce(s2)
+      mean = s1 / n
+      std = torch.sqrt((s2 - n * mean.square()).clamp(min=0.0) / (n - 1).clamp(min=1.0))
+      storage.advantages.copy_((adv - mean) / (std + 1e-8))
     sums = {"loss/policy": 0.0, "loss/value": 0.0, "loss/bounds": 0.0, "entropy": 0.0, "kl": 0.0,
             "clip_fraction": 0.0}
     count = 0
@@ -147,6 +154,9 @@ class PPO:
         kl = self._kl(batch["mean"], self._rollout_log_std, mean.detach(), self.policy.log_std.detach())
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if self.collective is not None:
+          self.collective.average_gradients(self.policy.parameters())
+          kl = self.collective.mean_scalar(kl)
         nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
         self.optimizer.step()
         self._adapt_lr(kl)

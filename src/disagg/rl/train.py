@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from disagg.config import TrainCfg
 from disagg.envs.factory import make_env_group
+from disagg.envs.spec import EnvGroupError
 from disagg.eval.play import resolve_device
 from disagg.rl.learner import Learner
 from disagg.rl.models import ModelCfg, Policy
@@ -26,43 +27,67 @@ def _save(learner: Learner, log_dir: Path) -> Path:
   return path
 
 
-def run_train(cfg: TrainCfg) -> Learner:
+class TrainingFault(RuntimeError):
+  """Training stopped because its env group failed; a checkpoint was written first."""
+
+
+def check_train_cfg(cfg: TrainCfg):
+  """Validate everything before any rank starts; returns the grasp-task config (None for other tasks)."""
   task_cfg = cfg.resolved_task_cfg()
   if cfg.iterations < 1:
     raise ValueError(f"--iterations {cfg.iterations}: must be >= 1")
   if cfg.resume is not None and not Path(cfg.resume).is_file():
     raise ValueError(f"--resume {cfg.resume}: no such checkpoint")
-  device = resolve_device(cfg.device)
-  envs = make_env_group(cfg.task, cfg.num_envs, device, cfg.seed, task_cfg=task_cfg)
-  learner = Learner(envs, cfg.learner, device, seed=cfg.seed)
+  return task_cfg
+
+
+def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=None, env_offset: int = 0,
+              total_envs: int | None = None, is_main: bool = True) -> Learner:
+  """Train on `envs` (default: a local env group for the task); only the main learner logs and saves."""
+  task_cfg = check_train_cfg(cfg)
+  device = device or resolve_device(cfg.device)
+  if envs is None:
+    envs = make_env_group(cfg.task, cfg.num_envs, device, cfg.seed, task_cfg=task_cfg)
+  learner = Learner(envs, cfg.learner, device, seed=cfg.seed, collective=collective, env_offset=env_offset,
+                    total_envs=total_envs)
   if cfg.resume is not None:
     learner.load(cfg.resume)
     print(f"[disagg] resumed {cfg.resume} at iteration {learner.iteration}")
   log_dir = Path(cfg.log_dir)
-  log_dir.mkdir(parents=True, exist_ok=True)
-  writer = SummaryWriter(log_dir=str(log_dir))
+  writer = None
+  if is_main:
+    log_dir.mkdir(parents=True, exist_ok=True)
+    writer = SummaryWriter(log_dir=str(log_dir))
   bar = tqdm(total=cfg.iterations, initial=learner.iteration, desc=f"train {cfg.task}", unit="it",
-             dynamic_ncols=True)
+             dynamic_ncols=True, disable=not is_main)
   try:
     while learner.iteration < cfg.iterations:
-      stats = learner.iterate(cfg.iterations)
-      for key, value in stats.items():
-        writer.add_scalar(key, value, learner.iteration)
+      try:
+        stats = learner.iterate(cfg.iterations)
+      except EnvGroupError as err:
+        path = _save(learner, log_dir) if is_main else None
+        raise TrainingFault(f"{err}; saved {path} (resume with --resume {log_dir / LAST})") from err
+      if writer is not None:
+        for key, value in stats.items():
+          writer.add_scalar(key, value, learner.iteration)
       bar.update(1)
       bar.set_postfix({"steps/s": f"{stats['perf/env_steps_per_s']:.0f}",
                        "return": f"{stats.get('episode/return', float('nan')):.2f}",
                        "success": f"{stats.get('episode/success', float('nan')):.2f}"})
-      if learner.iteration % cfg.learner.save_interval == 0:
+      if is_main and learner.iteration % cfg.learner.save_interval == 0:
         _save(learner, log_dir)
   except KeyboardInterrupt:
-    path = _save(learner, log_dir)
-    print(f"\n[disagg] interrupted: saved {path}; continue with --resume {log_dir / LAST}", file=sys.stderr)
+    if is_main:
+      path = _save(learner, log_dir)
+      print(f"\n[disagg] interrupted: saved {path}; continue with --resume {log_dir / LAST}", file=sys.stderr)
     raise
   finally:
     bar.close()
-    writer.close()
-  path = _save(learner, log_dir)
-  print(f"[disagg] {learner.iteration} iterations; checkpoint {path}")
+    if writer is not None:
+      writer.close()
+  if is_main:
+    path = _save(learner, log_dir)
+    print(f"[disagg] {learner.iteration} iterations; checkpoint {path}")
   envs.close()
   return learner
 

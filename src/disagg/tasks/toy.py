@@ -89,18 +89,33 @@ class _ToyEnvs:
     pass
 
 
-class MemoryEnvs(_ToyEnvs):
-  STATE = (*_ToyEnvs.STATE, "cue")
+def counter_bits(seed: int, index: torch.Tensor, counter: torch.Tensor) -> torch.Tensor:
+  """A pseudo-random bit per (seed, index, counter), the same however the envs are split across processes."""
+  x = index * 0x9E3779B1 + counter * 0x85EBCA77 + seed * 0xC2B2AE3D + 0x27D4EB2F
+  for shift, mult in ((33, 0xFF51AFD7), (29, 0xC4CEB9FE), (32, 1)):
+    x = (x ^ (x >> shift)) * mult
+  return (x >> 17) & 1
 
-  def __init__(self, num_envs: int, device: str = "cpu", seed: int = 0, cfg: ToyCfg | None = None) -> None:
+
+class MemoryEnvs(_ToyEnvs):
+  """Its cues depend only on (seed, global env index, episode count): deterministic under any split."""
+
+  STATE = (*_ToyEnvs.STATE, "cue", "episode", "seed")
+
+  def __init__(self, num_envs: int, device: str = "cpu", seed: int = 0, cfg: ToyCfg | None = None,
+               env_offset: int = 0) -> None:
     cfg = cfg or ToyCfg()
     super().__init__(num_envs, cfg.memory_length, device, seed)
+    self.seed = torch.tensor(seed, dtype=torch.long, device=self.device)
+    self.index = torch.arange(env_offset, env_offset + num_envs, device=self.device)
+    self.episode = torch.zeros(num_envs, dtype=torch.long, device=self.device)
     self.cue = torch.zeros(num_envs, device=self.device)
     self.spec = EnvSpec(obs=(ObsSpec("proprio", (2,), "float32"), ObsSpec("privileged", (2,), "float32")),
                         action_dim=1, num_envs=num_envs, episode_length=cfg.memory_length)
 
   def _new_episodes(self, mask):
-    signs = torch.randint(0, 2, (self.num_envs,), generator=self.generator, device=self.device) * 2 - 1
+    self.episode += mask.long()  # episode counts start at 1
+    signs = counter_bits(self.seed, self.index, self.episode) * 2 - 1
     self.cue.copy_(torch.where(mask, signs.float(), self.cue))
 
   def _observe(self):

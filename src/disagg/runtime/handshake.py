@@ -1,0 +1,73 @@
+"""Start-up exchange: each simulator sends its EnvSpec; its learner checks them all and answers.
+
+A simulator whose spec differs from its learner's first simulator's (observation groups, their shapes and
+dtypes, action size, episode length, reward terms) is refused with the differing field named, and every
+simulator is told, so none waits for a run that will not start.
+"""
+
+from __future__ import annotations
+
+import json
+
+import torch
+import torch.distributed as dist
+
+from disagg.envs.spec import EnvSpec
+
+class HandshakeError(RuntimeError):
+  """A simulator's spec does not fit the run; the message names the rank and the field."""
+
+
+def _send_bytes(data: bytes, dst: int, device) -> None:
+  dist.send(torch.tensor([len(data)], dtype=torch.int64, device=device), dst)
+  if data:
+    dist.send(torch.frombuffer(bytearray(data), dtype=torch.uint8).to(device), dst)
+
+
+def _recv_bytes(src: int, device) -> bytes:
+  size = torch.zeros(1, dtype=torch.int64, device=device)
+  dist.recv(size, src)
+  if size.item() == 0:
+    return b""
+  data = torch.zeros(int(size.item()), dtype=torch.uint8, device=device)
+  dist.recv(data, src)
+  return bytes(data.cpu().tolist())
+
+
+def spec_difference(reference: EnvSpec, other: EnvSpec) -> str | None:
+  """The first field in which `other` differs from `reference` (num_envs may differ), or None."""
+  if reference.names != other.names:
+    return f"observation groups {other.names} (expected {reference.names})"
+  for ref, got in zip(reference.obs, other.obs):
+    if ref.shape != got.shape:
+      return f"observation group {got.name} shape {got.shape} (expected {ref.shape})"
+    if ref.dtype != got.dtype:
+      return f"observation group {got.name} dtype {got.dtype} (expected {ref.dtype})"
+  for name in ("action_dim", "episode_length", "reward_terms"):
+    if getattr(reference, name) != getattr(other, name):
+      return f"{name} {getattr(other, name)} (expected {getattr(reference, name)})"
+  return None
+
+
+def sim_handshake(spec: EnvSpec, learner_rank: int, device) -> None:
+  """Send this sim's spec; raise HandshakeError if the learner refuses the run."""
+  _send_bytes(json.dumps(spec.to_dict()).encode(), learner_rank, device)
+  verdict = _recv_bytes(learner_rank, device).decode()
+  if verdict:
+    raise HandshakeError(verdict)
+
+
+def learner_handshake(sim_ranks: tuple[int, ...], device) -> list[EnvSpec]:
+  """Receive every sim's spec, check them against the first, answer all; raise on a mismatch."""
+  specs = [EnvSpec.from_dict(json.loads(_recv_bytes(r, device))) for r in sim_ranks]
+  problems = []
+  for rank, spec in zip(sim_ranks[1:], specs[1:]):
+    diff = spec_difference(specs[0], spec)
+    if diff is not None:
+      problems.append(f"sim rank {rank} refused at the handshake: {diff}, as sim rank {sim_ranks[0]} sends")
+  verdict = "; ".join(problems)
+  for rank in sim_ranks:
+    _send_bytes(verdict.encode(), rank, device)
+  if verdict:
+    raise HandshakeError(verdict)
+  return specs

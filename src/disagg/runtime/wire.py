@@ -1,0 +1,115 @@
+"""The wire format: one flat, pre-allocated byte buffer per simulator per step in each direction.
+
+The layout comes from the simulator's EnvSpec alone. Sim -> learner ("step"): a header (status, step
+counter, error length), an error text area, then every observation group in its own dtype (depth stays
+uint16), reward, terminated, truncated and the finished-episode statistics, each 8-byte aligned.
+Learner -> sim ("action"): a header (command, step counter) and the actions. `views` gives tensors that
+alias the buffer, so unpacking copies nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from disagg.envs.spec import DTYPES, EnvSpec, StepBatch
+
+ALIGN = 8
+ERROR_BYTES = 2048
+"""Room for a simulator's error message."""
+STATUS_OK, STATUS_ERROR = 0, 1
+COMMAND_STEP, COMMAND_STOP = 0, 1
+
+
+@dataclass(frozen=True)
+class Field:
+  name: str
+  shape: tuple[int, ...]
+  dtype: torch.dtype
+  offset: int
+
+  @property
+  def nbytes(self) -> int:
+    return math.prod(self.shape) * torch.empty((), dtype=self.dtype).element_size()
+
+
+class Layout:
+  """Named fields at fixed byte offsets of one flat uint8 buffer."""
+
+  def __init__(self, fields: list[tuple[str, tuple[int, ...], torch.dtype]]) -> None:
+    self.fields: dict[str, Field] = {}
+    offset = 0
+    for name, shape, dtype in fields:
+      f = Field(name, tuple(shape), dtype, offset)
+      self.fields[name] = f
+      offset += -(-f.nbytes // ALIGN) * ALIGN
+    self.nbytes = offset
+
+  def buffer(self, device) -> torch.Tensor:
+    return torch.zeros(self.nbytes, dtype=torch.uint8, device=device)
+
+  def views(self, buffer: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Tensors aliasing `buffer`, one per field."""
+    if buffer.numel() != self.nbytes:
+      raise ValueError(f"buffer of {buffer.numel()} bytes: the layout needs {self.nbytes}")
+    return {name: buffer[f.offset:f.offset + f.nbytes].view(f.dtype).view(f.shape) for name, f in self.fields.items()}
+
+
+def step_layout(spec: EnvSpec) -> Layout:
+  """Sim -> learner message of one step of `spec.num_envs` envs."""
+  n = spec.num_envs
+  fields = [("header", (4,), torch.int64), ("error", (ERROR_BYTES,), torch.uint8)]
+  fields += [(f"obs/{o.name}", (n, *o.shape), DTYPES[o.dtype]) for o in spec.obs]
+  fields += [("reward", (n,), torch.float32), ("terminated", (n,), torch.bool), ("truncated", (n,), torch.bool),
+             ("episode_return", (n,), torch.float32), ("episode_length", (n,), torch.int64),
+             ("episode_success", (n,), torch.bool), ("reward_terms", (len(spec.reward_terms), n), torch.float32)]
+  return Layout(fields)
+
+
+def action_layout(spec: EnvSpec) -> Layout:
+  """Learner -> sim message: command header and the actions of the sim's envs."""
+  return Layout([("header", (2,), torch.int64), ("actions", (spec.num_envs, spec.action_dim), torch.float32)])
+
+
+def pack_step(views: dict[str, torch.Tensor], spec: EnvSpec, batch: StepBatch, step: int) -> None:
+  """Copy a StepBatch into a step message's views (status OK)."""
+  views["header"].copy_(torch.tensor([STATUS_OK, step, 0, 0]))
+  for o in spec.obs:
+    views[f"obs/{o.name}"].copy_(batch.obs[o.name])
+  for name in ("reward", "terminated", "truncated", "episode_return", "episode_length", "episode_success"):
+    views[name].copy_(getattr(batch, name))
+  for i, term in enumerate(spec.reward_terms):
+    views["reward_terms"][i].copy_(batch.reward_terms[term])
+
+
+def pack_reset(views: dict[str, torch.Tensor], spec: EnvSpec, obs: dict[str, torch.Tensor]) -> None:
+  """The first message after the handshake: the observations after reset, everything else zero."""
+  for v in views.values():
+    v.zero_()
+  for o in spec.obs:
+    views[f"obs/{o.name}"].copy_(obs[o.name])
+
+
+def pack_error(views: dict[str, torch.Tensor], step: int, message: str) -> None:
+  text = message.encode("utf-8", errors="replace")[:ERROR_BYTES]
+  views["header"].copy_(torch.tensor([STATUS_ERROR, step, len(text), 0]))
+  views["error"][: len(text)].copy_(torch.frombuffer(bytearray(text), dtype=torch.uint8))
+
+
+def read_error(views: dict[str, torch.Tensor]) -> str | None:
+  """The sim's error text when its status is an error, else None."""
+  status, _, length, _ = views["header"].tolist()
+  if status == STATUS_OK:
+    return None
+  return bytes(views["error"][:length].cpu().tolist()).decode("utf-8", errors="replace")
+
+
+def unpack_step(views: dict[str, torch.Tensor], spec: EnvSpec) -> StepBatch:
+  """A StepBatch whose tensors alias the message (no copies)."""
+  return StepBatch(obs={o.name: views[f"obs/{o.name}"] for o in spec.obs}, reward=views["reward"],
+                   terminated=views["terminated"], truncated=views["truncated"],
+                   episode_return=views["episode_return"], episode_length=views["episode_length"],
+                   episode_success=views["episode_success"],
+                   reward_terms={t: views["reward_terms"][i] for i, t in enumerate(spec.reward_terms)})
