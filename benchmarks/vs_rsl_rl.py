@@ -1,7 +1,8 @@
 """disagg's PPO against mjlab's own rsl_rl trainer on Mjlab-Cartpole-Swingup (state, CPU).
 
 Same env-step budget (num_envs x horizon x iterations), same networks (MLP actor and critic of mjlab's
-cartpole config, (64, 64) ELU) and the same PPO settings where both have them (mjlab's cartpole config);
+cartpole config, (64, 64) ELU) and the same PPO settings where both have them (mjlab's cartpole config,
+which also turns observation normalization off and leaves actions unclipped);
 3 seeds each. Each final policy is then run deterministically for one full episode on fresh envs; the
 table gives the mean episode return and the wall-clock per training iteration.
 
@@ -83,7 +84,7 @@ def run_disagg(args, seed: int) -> tuple[float, float]:
                learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm,
                clip_actions=ref.clip_actions or 0.0)
   model = ModelCfg(actor_rnn_hidden=0, actor_mlp=hidden, critic_rnn_hidden=0, critic_mlp=tuple(ref.critic.hidden_dims),
-                   init_log_std=0.0)
+                   init_log_std=0.0, normalize_obs=ref.actor.obs_normalization)
   envs = make_env_group(TASK, args.num_envs, args.device, seed)
   learner = Learner(envs, LearnerCfg(ppo=ppo, model=model), args.device, seed=seed)
   start = time.perf_counter()

@@ -200,7 +200,8 @@ class Learner:
     _set_rng_state(state["rng"], self.generator)
     self.shuffle_generator.set_state(state["shuffle_rng"])
     self.iteration = state["iteration"]
-    if state["env"] is not None and hasattr(self.envs, "load_state_dict"):
+    # Env state and rollout carry belong to one process's envs: restored for a single learner only.
+    if state["env"] is not None and hasattr(self.envs, "load_state_dict") and self.collective is None:
       self.envs.load_state_dict(state["env"])
       carry = state["carry"]
       self.obs = {k: v.to(self.device) for k, v in carry["obs"].items()}

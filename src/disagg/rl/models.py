@@ -22,6 +22,8 @@ from disagg.rl.normalizers import RunningNorm
 
 State = tuple[torch.Tensor, torch.Tensor]
 """LSTM (h, c), each [layers, N, hidden]; empty tensors for an MLP."""
+_NO_STATE: State = (torch.zeros(0), torch.zeros(0))
+"""What a feed-forward core is given when a mini-batch carries no states."""
 
 
 @dataclass
@@ -50,6 +52,12 @@ class ModelCfg:
   """Critic MLP after the LSTM."""
   init_log_std: float = 0.0
   """Initial log standard deviation of the Gaussian."""
+  normalize_obs: bool = True
+  """Normalize vector observation groups by running mean / std (images never are)."""
+  obs_clip: float = 5.0
+  """Normalized observations are clipped to +- this many standard deviations."""
+  obs_eps: float = 1e-2
+  """Added to the running variance: inputs that barely varied so far are not blown up when they start to."""
   depth_near_mm: float = 500.0
   """Depth mapped to 0 [mm]."""
   depth_far_mm: float = 1300.0
@@ -146,7 +154,8 @@ class Policy(nn.Module):
     self.image_groups = tuple(g for g in actor_groups if spec.group(g).is_image)
     self.vector_groups = tuple(dict.fromkeys(g for g in (*actor_groups, *critic_groups)
                                              if not spec.group(g).is_image))
-    self.norms = nn.ModuleDict({g: RunningNorm(spec.group(g).shape) for g in self.vector_groups})
+    self.norms = nn.ModuleDict({g: RunningNorm(spec.group(g).shape, eps=cfg.obs_eps, clip=cfg.obs_clip) for g in self.vector_groups
+                                if cfg.normalize_obs})
     self.encoders = nn.ModuleDict({g: ImageEncoder(spec.group(g), cfg) for g in self.image_groups})
     actor_in = cfg.embedding_dim * len(self.image_groups) + sum(
       math.prod(spec.group(g).shape) for g in actor_groups if g not in self.image_groups)
@@ -185,8 +194,8 @@ class Policy(nn.Module):
   def step(self, actor_x: torch.Tensor, critic_x: torch.Tensor, state: dict[str, State],
            starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, State]]:
     """One time step from precomputed features -> mean [N, A], normalized value [N], new state."""
-    a, actor_state = self.actor_core(actor_x, state["actor"], starts)
-    c, critic_state = self.critic_core(critic_x, state["critic"], starts)
+    a, actor_state = self.actor_core(actor_x, state.get("actor", _NO_STATE), starts)
+    c, critic_state = self.critic_core(critic_x, state.get("critic", _NO_STATE), starts)
     mean = self.mu(self.actor_mlp(a))
     value = self.value(self.critic_mlp(c)).squeeze(-1)
     return mean, value, {"actor": actor_state, "critic": critic_state}

@@ -133,9 +133,13 @@ class PPO:
     sums = {"loss/policy": 0.0, "loss/value": 0.0, "loss/bounds": 0.0, "entropy": 0.0, "kl": 0.0,
             "clip_fraction": 0.0}
     count = 0
+    recurrent = self.policy.recurrent
     for _ in range(cfg.epochs):
-      for env_ids in storage.minibatch_envs(cfg.num_minibatches, generator):
-        batch = storage.sequences(env_ids)
+      if recurrent:
+        batches = (storage.sequences(ids) for ids in storage.minibatch_envs(cfg.num_minibatches, generator))
+      else:
+        batches = (storage.samples(ids) for ids in storage.minibatch_samples(cfg.num_minibatches, generator))
+      for batch in batches:
         mean, value = self.evaluate(batch)
         dist = self.distribution(mean)
         log_prob = dist.log_prob(batch["actions"]).sum(-1)

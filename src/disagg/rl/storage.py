@@ -91,6 +91,29 @@ class RolloutStorage:
     perm = torch.randperm(self.num_envs, generator=generator, device=generator.device).to(self.device)
     return list(perm.chunk(num_minibatches))
 
+  def samples(self, sample_ids: torch.Tensor) -> dict:
+    """Single steps picked over the flattened [H * N] axis, as sequences of length 1 ([1, B, ...]).
+
+    Only for feed-forward policies, which need no hidden state: their mini-batches then mix steps and
+    envs freely (as rsl_rl does) instead of taking whole env histories."""
+    def pick(x: torch.Tensor) -> torch.Tensor:
+      return x.flatten(0, 1).index_select(0, sample_ids).unsqueeze(0)
+
+    return {
+      "obs": {g: pick(x) for g, x in self.obs.items()},
+      "actions": pick(self.actions), "mean": pick(self.mean), "log_prob": pick(self.log_prob),
+      "values": pick(self.values), "advantages": pick(self.advantages), "returns": pick(self.returns),
+      "starts": pick(self.starts), "states": {},
+    }
+
+  def minibatch_samples(self, num_minibatches: int, generator: torch.Generator) -> list[torch.Tensor]:
+    """A random split of the H * N step indices into `num_minibatches` groups."""
+    total = self.horizon * self.num_envs
+    if not 1 <= num_minibatches <= total:
+      raise ValueError(f"--ppo.num-minibatches {num_minibatches}: must lie in [1, {total}]")
+    perm = torch.randperm(total, generator=generator, device=generator.device).to(self.device)
+    return list(perm.chunk(num_minibatches))
+
   def sequences(self, env_ids: torch.Tensor) -> dict:
     """The mini-batch of envs `env_ids` as B' = S * B sequences of length L (time-major, [L, B', ...])."""
     s, l, b = self.num_seqs, self.seq_len, len(env_ids)
