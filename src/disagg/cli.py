@@ -38,7 +38,7 @@ def train(cfg: TrainCfg, argv: list[str]) -> int:
 
     return run_rank(cfg)
   check_train_cfg(cfg)
-  if cfg.topology().world_size > 1:
+  if cfg.topology.world_size > 1:
     from disagg.runtime.launch import launch_local
 
     return launch_local(argv, cfg)

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from disagg.rl.learner import LearnerCfg
+from disagg.runtime.topology import TopologyCfg
 from disagg.tasks.grasp import GraspTaskCfg
 from disagg.tasks.grasp.cameras import parse_resolution
 
@@ -95,24 +98,5 @@ class TrainCfg(TaskSelect):
   """PPO, network sizes, observation groups, checkpoint interval."""
   num_envs: int = field(default=64)
   """Parallel environments (worlds) of each simulating rank: per sim, or per colocated rank."""
-  sims: int = 0
-  """Simulator ranks per learner; 0 trains colocated (data parallel when --learners > 1)."""
-  learners: int = 1
-  """Learner ranks; each serves --sims simulator ranks."""
-  sim_devices: tuple[str, ...] | None = None
-  """Device of each sim rank, learner-major (default: the last GPU of each node learns, the others simulate)."""
-  learner_devices: tuple[str, ...] | None = None
-  """Device of each learner rank (default: auto)."""
-  step_timeout: float = 60.0
-  """Seconds a learner waits for a simulator's step before it checkpoints and exits non-zero."""
-  idle_timeout: float = 1800.0
-  """Seconds a simulator waits for its learner's next actions."""
-  master_port: int = 0
-  """Rendezvous port when `disagg train` starts the ranks itself (0: a free one)."""
-
-  def topology(self):
-    from disagg.runtime.topology import TopologyCfg
-
-    return TopologyCfg(sims=self.sims, learners=self.learners, sim_devices=self.sim_devices,
-                       learner_devices=self.learner_devices, step_timeout=self.step_timeout,
-                       idle_timeout=self.idle_timeout, master_port=self.master_port)
+  topology: Annotated[TopologyCfg, tyro.conf.OmitArgPrefixes] = field(default_factory=TopologyCfg)
+  """Simulator and learner ranks, devices, timeouts (flags --sims, --learners, --step-timeout, ...)."""

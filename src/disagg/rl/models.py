@@ -56,8 +56,8 @@ class ModelCfg:
   """Normalize vector observation groups by running mean / std (images never are)."""
   obs_clip: float = 5.0
   """Normalized observations are clipped to +- this many standard deviations."""
-  obs_eps: float = 1e-2
-  """Added to the running variance: inputs that barely varied so far are not blown up when they start to."""
+  obs_eps: float = 1e-5
+  """Added to the running variance before the square root."""
   depth_near_mm: float = 500.0
   """Depth mapped to 0 [mm]."""
   depth_far_mm: float = 1300.0

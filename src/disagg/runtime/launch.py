@@ -45,7 +45,7 @@ def _stop(procs: list[subprocess.Popen], grace: float, sig=None) -> None:
 
 def launch_local(argv: list[str], cfg) -> int:
   """Run every rank of `cfg`'s topology as a child of this process; returns the run's exit code."""
-  topo = cfg.topology()
+  topo = cfg.topology
   world = topo.world_size
   port = topo.master_port or free_port()
   print(f"[disagg] {world} ranks: {topo.learners} learner(s) x {topo.sims} sim(s), {cfg.num_envs} envs per "

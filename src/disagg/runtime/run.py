@@ -21,7 +21,7 @@ def run_rank(cfg) -> int:
   from disagg.runtime.sim_worker import run_sim
 
   rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
-  topo = cfg.topology()
+  topo = cfg.topology
   num_gpus = torch.cuda.device_count()
   here = placement(rank, world, topo, num_gpus)
   task_cfg = check_train_cfg(cfg)

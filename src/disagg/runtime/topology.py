@@ -19,11 +19,11 @@ class TopologyCfg:
   """How many of each rank, and on which devices."""
 
   sims: int = 0
-  """Simulator ranks per learner (0: colocated data parallelism)."""
+  """Simulator ranks per learner; 0 trains colocated (data parallel when --learners > 1)."""
   learners: int = 1
-  """Learner ranks (each with its own sims)."""
+  """Learner ranks; each serves --sims simulator ranks."""
   sim_devices: tuple[str, ...] | None = None
-  """Device of each sim rank, learner-major (default: auto)."""
+  """Device of each sim rank, learner-major (default: the last GPU of each group learns, the others simulate)."""
   learner_devices: tuple[str, ...] | None = None
   """Device of each learner rank (default: auto)."""
   step_timeout: float = 60.0
