@@ -5,7 +5,7 @@ perf/env_steps_per_s after the first iteration (which compiles kernels). On one 
 share its cores, so this measures the runtime's overhead, not the multi-GPU gain.
 
   python benchmarks/disagg_throughput.py --task Disagg-Grasp-KukaAllegro-Depth --resolution 80x60 \\
-      --sims 2 --envs-per-sim 16 --iterations 4
+      --sims 2 --envs-per-sim 16 --iterations 4 --pipelines 1 2
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ def main() -> None:
   parser.add_argument("--resolution", default="80x60")
   parser.add_argument("--sims", type=int, nargs="+", default=[2])
   parser.add_argument("--envs-per-sim", type=int, default=16)
+  parser.add_argument("--pipelines", type=int, nargs="+", default=[1, 2], help="--pipeline values to run")
   parser.add_argument("--iterations", type=int, default=4, help=">= 2: the first is not counted")
   parser.add_argument("--device", default="cpu")
   parser.add_argument("--extra", nargs=argparse.REMAINDER, default=["--learner.ppo.epochs", "1",
@@ -48,8 +49,9 @@ def main() -> None:
   print("|---|---|---|---|")
   for s in args.sims:
     total = s * args.envs_per_sim
-    runs = {f"{s} sims + 1 learner": ["--sims", str(s), "--num-envs", str(args.envs_per_sim)],
-            "colocated, 1 process": ["--num-envs", str(total)]}
+    runs = {f"{s} sims + 1 learner" + (f", --pipeline {k}" if k > 1 else ""):
+            ["--sims", str(s), "--num-envs", str(args.envs_per_sim), "--pipeline", str(k)] for k in args.pipelines}
+    runs["colocated, 1 process"] = ["--num-envs", str(total)]
     for name, flags in runs.items():
       with tempfile.TemporaryDirectory() as log_dir:
         cmd = [sys.executable, "-m", "disagg.cli", "train", *common, *flags, "--log-dir", log_dir, *args.extra]

@@ -2,7 +2,9 @@
 
 Two ranks on this machine (gloo over loopback on CPU; NCCL GPU to GPU with --device cuda on two GPUs).
 Each round trip: the learner sends one action message, the sim answers with one step message.
-  packed:  sim packs a StepBatch into its step message, learner unpacks it (views) into its storage
+  packed:  the real path: `run_sim` packs a StepBatch into its step message and sends it; `RemoteEnvs`
+           receives it straight into the storage's observation buffers (views, no copy) and the learner
+           records rewards and dones
   floor:   the same byte counts as single contiguous tensors, no packing, no unpacking
   memcpy:  an in-process copy of the step message's bytes
 Depth 160x120 (uint16) plus the Depth task's vector groups and reward terms.
@@ -22,9 +24,11 @@ from datetime import timedelta
 import torch
 import torch.distributed as dist
 
-from disagg.envs.spec import EnvSpec, ObsSpec, StepBatch
+from disagg.envs.spec import EnvGroup, EnvSpec, ObsSpec, StepBatch
 from disagg.rl.storage import RolloutStorage
 from disagg.runtime import wire
+from disagg.runtime.remote import RemoteEnvs
+from disagg.runtime.sim_worker import run_sim
 
 TERMS = ("reach", "object_to_goal", "lift", "finger_curl", "action")
 
@@ -45,38 +49,46 @@ def fake_batch(s: EnvSpec, device) -> StepBatch:
                    device=device), episode_success=zeros, reward_terms={t: torch.randn(n, device=device) for t in TERMS})
 
 
+class FixedEnvs(EnvGroup):
+  """A simulator whose every step returns the same batch (the benchmark times the wire, not physics)."""
+
+  def __init__(self, s: EnvSpec, device) -> None:
+    self.spec, self.device, self.batch = s, device, fake_batch(s, device)
+
+  def reset(self):
+    return self.batch.obs
+
+  def step(self, actions):
+    return self.batch
+
+
 def rank_main(rank: int, counts: list[int], reps: int, device: str) -> None:
   dist.init_process_group("nccl" if device.startswith("cuda") else "gloo", rank=rank, world_size=2,
                           timeout=timedelta(seconds=600))
   dev = torch.device(f"cuda:{rank}") if device.startswith("cuda") else torch.device("cpu")
   for n in counts:
     s = spec(n)
-    step_layout, action_layout = wire.step_layout(s), wire.action_layout(s)
-    step_buf, action_buf = step_layout.buffer(dev), action_layout.buffer(dev)
-    step_views, action_views = step_layout.views(step_buf), action_layout.views(action_buf)
-    floor_step, floor_action = torch.empty_like(step_buf), torch.empty_like(action_buf)
-    if rank == 1:  # the simulator
-      batch = fake_batch(s, dev)
-      for _ in range(reps + 2):
-        dist.recv(action_buf, 0)
-        wire.pack_step(step_views, s, batch, 1)
-        dist.send(step_buf, 0)
+    step_bytes, action_bytes = wire.step_layout(s).nbytes, wire.action_layout(s).nbytes
+    floor_step = torch.zeros(step_bytes, dtype=torch.uint8, device=dev)
+    floor_action = torch.zeros(action_bytes, dtype=torch.uint8, device=dev)
+    if rank == 1:  # the simulator: the real sim loop (pack into its message, send) until told to stop
+      run_sim([FixedEnvs(s, dev)], 0, dev)
       for _ in range(reps + 2):
         dist.recv(floor_action, 0)
         dist.send(floor_step, 0)
       continue
-    storage = RolloutStorage(s, s.names, 2, 1, {}, dev)
+    # The learner: RemoteEnvs receiving straight into the storage's observation buffers.
+    envs = RemoteEnvs((1,), dev, dev, step_timeout=600)
+    horizon = reps + 2
+    storage = RolloutStorage(s, s.names, horizon, 1, {}, dev, obs_buffers=envs.observation_slots(horizon + 1))
     actions = torch.zeros(n, 11, device=dev)
 
     def packed(t):
-      action_views["actions"].copy_(actions)
-      dist.send(action_buf, 1)
-      dist.recv(step_buf, 1)
-      got = wire.unpack_step(step_views, s)
-      for g, buf in storage.obs.items():
-        buf[t % 2].copy_(got.obs[g])
-      storage.rewards[t % 2].copy_(got.reward)
-      storage.dones[t % 2].copy_(got.terminated | got.truncated)
+      envs.send(actions)
+      got = envs.receive()
+      storage.add_outcome(t, got.reward, got.done)
+      for g, buf in storage.obs.items():  # already there: the received views are the storage
+        assert got.obs[g].data_ptr() == buf[min(t + 1, horizon - 1)].data_ptr() or t + 1 >= horizon
 
     def floor(t):
       dist.send(floor_action, 1)
@@ -89,20 +101,21 @@ def rank_main(rank: int, counts: list[int], reps: int, device: str) -> None:
       if dev.type == "cuda":
         torch.cuda.synchronize()
       start = time.perf_counter()
-      for t in range(reps):
+      for t in range(2, reps + 2):
         fn(t)
       if dev.type == "cuda":
         torch.cuda.synchronize()
       results[name] = (time.perf_counter() - start) / reps
-    dst = torch.empty_like(step_buf)
+      if name == "packed":
+        envs.close()
+    dst = torch.empty_like(floor_step)
     start = time.perf_counter()
     for _ in range(reps):
-      dst.copy_(step_buf)
+      dst.copy_(floor_step)
     if dev.type == "cuda":
       torch.cuda.synchronize()
     results["memcpy"] = (time.perf_counter() - start) / reps
-    mb = step_layout.nbytes / 1e6
-    print(f"| {n} | {mb:.1f} | {results['packed'] * 1e3:.2f} | {results['floor'] * 1e3:.2f} | "
+    print(f"| {n} | {step_bytes / 1e6:.1f} | {results['packed'] * 1e3:.2f} | {results['floor'] * 1e3:.2f} | "
           f"{results['memcpy'] * 1e3:.2f} | {results['packed'] / results['floor']:.2f} |", flush=True)
   dist.destroy_process_group()
 

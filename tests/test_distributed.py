@@ -34,6 +34,28 @@ def test_two_simulators_match_one_process_bitwise(tmp_path):
     assert torch.equal(a[name], b[name]), name
 
 
+def test_pipelined_simulators_learn_the_same_as_one_process(tmp_path):
+  """--pipeline 2: each sim steps its envs in two halves, the learner infers phase by phase; the learning is
+  the same (same noise, same storage slots), up to the floating-point effect of half-size forward batches."""
+  split = disagg("train", *TOY, "--sims", "2", "--pipeline", "2", "--num-envs", "4", "--iterations", "3",
+                 "--log-dir", str(tmp_path / "p"))
+  assert split.returncode == 0, split.stderr[-3000:]
+  assert "(2 x 2, pipelined)" in split.stdout
+  whole = disagg("train", *TOY, "--num-envs", "8", "--iterations", "3", "--log-dir", str(tmp_path / "w"))
+  assert whole.returncode == 0, whole.stderr[-3000:]
+  a, b = params(tmp_path / "p" / "last.pt"), params(tmp_path / "w" / "last.pt")
+  for name in a:
+    torch.testing.assert_close(a[name].float(), b[name].float(), rtol=1e-5, atol=1e-5, msg=name)
+  assert torch.load(tmp_path / "p" / "last.pt", weights_only=False)["iteration"] == 3
+
+
+def test_pipeline_needs_simulators_and_divisible_envs():
+  colocated = disagg("train", *TOY, "--pipeline", "2", "--num-envs", "4", "--iterations", "1")
+  assert colocated.returncode == 2 and "--pipeline 2: needs simulator ranks" in colocated.stderr
+  odd = disagg("train", *TOY, "--sims", "2", "--pipeline", "2", "--num-envs", "5", "--iterations", "1")
+  assert odd.returncode == 2 and "--num-envs 5 with --pipeline 2" in odd.stderr
+
+
 def test_data_parallel_matches_one_process_within_allreduce_tolerance(tmp_path):
   one_batch = ["--learner.ppo.num-minibatches", "1"]  # the same mini-batch contents on both sides
   dp = disagg("train", *TOY, *one_batch, "--learners", "2", "--num-envs", "4", "--iterations", "3",
@@ -102,33 +124,38 @@ HANDSHAKE = textwrap.dedent("""
   import os, sys, datetime, torch, torch.distributed as dist
   from disagg.envs.spec import EnvSpec, ObsSpec
   from disagg.runtime.handshake import HandshakeError, learner_handshake, sim_handshake
-  rank = int(os.environ["RANK"])
+  rank, case = int(os.environ["RANK"]), os.environ["CASE"]
+  odd = rank == 2  # the sim that differs, in the way `case` names
   dist.init_process_group("gloo", rank=rank, world_size=3, timeout=datetime.timedelta(seconds=60))
-  res = (1, 60, 80) if rank != 2 else (1, 120, 160)
+  res = (1, 120, 160) if odd and case == "shape" else (1, 60, 80)
   spec = EnvSpec(obs=(ObsSpec("proprio", (7,), "float32"), ObsSpec("depth", res, "uint16")), action_dim=11,
-                 num_envs=4, episode_length=600)
+                 num_envs=5 if odd and case == "envs" else 4, episode_length=600)
   try:
     if rank == 0:
       learner_handshake((1, 2), "cpu")
     else:
-      sim_handshake(spec, 0, "cpu")
+      sim_handshake(spec, 0, "cpu", phases=2 if odd and case == "phases" else 1)
     print("accepted")
   except HandshakeError as err:
     print("refused:", err)
 """)
 
 
-def test_mismatched_simulator_spec_is_refused_at_the_handshake(tmp_path):
+@pytest.mark.parametrize("case, named", [
+  ("shape", "observation group depth shape (1, 120, 160) (expected (1, 60, 80))"),
+  ("envs", "num_envs 5 per phase (expected 4"),
+  ("phases", "pipeline phases 2 (the learner runs --pipeline 1)"),
+])
+def test_mismatched_simulator_spec_is_refused_at_the_handshake(tmp_path, case, named):
   from disagg.runtime.launch import free_port
 
   script = tmp_path / "handshake.py"
   script.write_text(HANDSHAKE)
-  env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port())}
+  env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()), "CASE": case}
   procs = [subprocess.Popen([sys.executable, str(script)], env={**env, "RANK": str(r)}, stdout=subprocess.PIPE,
                             text=True) for r in range(3)]
   outs = [p.communicate(timeout=120)[0] for p in procs]
-  assert "refused: sim rank 2 refused at the handshake: observation group depth shape (1, 120, 160) " \
-         "(expected (1, 60, 80))" in outs[0]
+  assert f"refused: sim rank 2 refused at the handshake: {named}" in outs[0], outs[0]
   assert all("refused" in out for out in outs), outs
 
 

@@ -21,7 +21,7 @@ def test_storage_bytes_match_the_analytical_count():
   states = (h // seq) * (2 * 2 * 1024 + 2 * 1 * 1024) * 4  # (h, c) at each sequence start only
   analytical = h * n * per_step + n * states
   assert storage.nbytes() == pytest.approx(analytical, rel=0.05)
-  assert storage.obs["depth"].dtype == torch.uint16 and storage.obs["depth"].shape == (h, n, 1, 120, 160)
+  assert storage.obs["depth"].dtype == torch.uint16 and storage.obs["depth"].shape == (h, 1, n, 1, 120, 160)
   assert storage.states["actor"][0].shape == (h // seq, 2, n, 1024)
 
 
@@ -32,7 +32,7 @@ def test_sequence_length_must_divide_the_horizon():
 
 def test_minibatches_split_envs_without_copying_the_buffer():
   storage = RolloutStorage(_depth_spec(8), ("proprio", "depth"), 4, 2, {"actor": (1, 3)}, "cpu")
-  storage.obs["proprio"].copy_(torch.arange(4 * 8 * 75, dtype=torch.float32).view(4, 8, 75))
+  storage.obs["proprio"].copy_(torch.arange(4 * 8 * 75, dtype=torch.float32).view(4, 1, 8, 75))
   parts = storage.minibatch_envs(2, torch.Generator().manual_seed(0))
   assert sorted(torch.cat(parts).tolist()) == list(range(8))
   batch = storage.sequences(parts[0])
@@ -40,6 +40,38 @@ def test_minibatches_split_envs_without_copying_the_buffer():
   assert seqs.shape == (2, 8, 75)
   env = int(parts[0][1])
   # sequence index s * B + b holds env b's steps s*L .. s*L+L-1
-  assert torch.equal(seqs[:, 1], storage.obs["proprio"][0:2, env])
-  assert torch.equal(seqs[:, 4 + 1], storage.obs["proprio"][2:4, env])
+  assert torch.equal(seqs[:, 1], storage.obs["proprio"][0:2, 0, env])
+  assert torch.equal(seqs[:, 4 + 1], storage.obs["proprio"][2:4, 0, env])
   assert batch["obs"]["depth"].dtype == torch.uint16
+
+
+def test_a_ring_of_received_messages_is_the_storage_and_phases_land_in_their_blocks():
+  """2 sims x 2 pipeline phases x 3 envs: the ring's obs fields are the storage's buffers (a message
+  received into slot t is storage step t, no copy), and per-phase writes put env i at block i // 3."""
+  from disagg.runtime import wire
+
+  h, sims, phases, per_block = 4, 2, 2, 3
+  blocks, n = sims * phases, sims * phases * per_block
+  layout = wire.step_layout(_depth_spec(per_block))
+  ring = wire.Ring(layout, blocks, h + 1, "cpu")
+  obs_buffers = {g: ring.field(f"obs/{g}") for g in ("proprio", "privileged", "depth")}
+  storage = RolloutStorage(_depth_spec(n), ("proprio", "depth"), h, 2, {"actor": (1, 5)}, "cpu",
+                           blocks=blocks, phases=phases, obs_buffers=obs_buffers)
+  # what a sim's message for (slot 2, block 3) carries arrives in storage step 2, envs 9..11
+  views = ring.views(2, 3)
+  views["obs/proprio"].copy_(torch.arange(3 * 75, dtype=torch.float32).view(3, 75))
+  views["obs/depth"].fill_(777)
+  assert storage.obs["proprio"].data_ptr() == ring.buffer.data_ptr() + layout.fields["obs/proprio"].offset
+  batch = storage.sequences(torch.tensor([10, 1]))  # [L=2, S*B=2*2, ...]: step 2 is sequence 1's first
+  assert torch.equal(batch["obs"]["proprio"][0, 2], torch.arange(75, 150, dtype=torch.float32))  # env 10
+  depth = batch["obs"]["depth"].int()
+  assert int(depth[0, 2].min()) == 777 and int(depth[0, 3].max()) == 0
+  # phase 1 owns blocks 1 and 3 (envs 3..5 and 9..11): its values land there, in sim-major order
+  obs = {g: ring.field(f"obs/{g}")[0, 1::phases] for g in ("proprio", "depth")}
+  state = {"actor": (torch.zeros(1, 6, 5), torch.ones(1, 6, 5))}
+  storage.add(0, obs, state, torch.ones(6, dtype=torch.bool), torch.arange(6.0)[:, None].expand(6, 11),
+              torch.zeros(6, 11), torch.zeros(6), torch.arange(6.0), phase=1)
+  assert storage.values[0].tolist() == [0, 0, 0, 0, 1, 2, 0, 0, 0, 3, 4, 5]
+  assert storage.states["actor"][1][0, 0, :, 0].tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 0, 1, 1, 1]
+  storage.add_outcome(0, torch.full((6,), 2.0), torch.ones(6, dtype=torch.bool), phase=1)
+  assert storage.dones[0].tolist() == [False] * 3 + [True] * 3 + [False] * 3 + [True] * 3

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from disagg.envs.spec import EnvSpec, ObsSpec, StepBatch
+from disagg.envs.spec import EnvGroup, EnvSpec, ObsSpec, StepBatch
 
 _DTYPE_NAMES = {torch.float32: "float32", torch.float16: "float16", torch.uint16: "uint16",
                 torch.uint8: "uint8", torch.bool: "bool"}
@@ -26,7 +26,7 @@ def flatten_obs(obs: dict) -> dict[str, torch.Tensor]:
   return flat
 
 
-class LocalEnvs:
+class LocalEnvs(EnvGroup):
   """Runs an mjlab `ManagerBasedRlEnv` (ours or mjlab's own tasks) in-process."""
 
   def __init__(self, env) -> None:

@@ -105,3 +105,42 @@ class StepBatch:
   @property
   def done(self) -> torch.Tensor:
     return self.terminated | self.truncated
+
+
+class EnvGroup:
+  """The env-group interface the learner drives; subclasses give `spec`, `reset()` and `step()`.
+
+  The learner talks to a group in two halves, `send(actions, phase)` then `receive(phase)`, so that a
+  group stepped in `phases` parts (a pipelined remote group) can overlap the learner's inference on one
+  part with the stepping of another. Envs are laid out as `blocks` blocks of `block_envs` each (env i is
+  env `i % block_envs` of block `i // block_envs`); phase p owns blocks p, p + phases, p + 2 * phases, ...
+  A plain group is one block and one phase, and `receive` simply steps it with the actions sent.
+  """
+
+  spec: EnvSpec
+  phases: int = 1
+
+  @property
+  def blocks(self) -> int:
+    return self.phases
+
+  @property
+  def block_envs(self) -> int:
+    return self.spec.num_envs // self.blocks
+
+  def send(self, actions: torch.Tensor, phase: int = 0) -> None:
+    """Hand over the actions of phase `phase`'s envs ([envs of the phase, action_dim])."""
+    self._pending = actions
+
+  def receive(self, phase: int = 0) -> StepBatch:
+    """The outcome of the actions last sent to phase `phase`; observations are [envs of the phase, ...] or,
+    as views of a receive buffer, [blocks of the phase, block_envs, ...]."""
+    batch = self.step(self._pending)
+    self._pending = None
+    return batch
+
+  def observation_slots(self, slots: int) -> dict[str, torch.Tensor] | None:
+    """A group that can receive its observations straight into the learner's storage returns
+    {group: [slots, blocks, block_envs, ...]} views it writes step k's observations into (slot
+    1 + (k - 1) % (slots - 1); slot 0 is the caller's), so nothing is copied on the way; None otherwise."""
+    return None

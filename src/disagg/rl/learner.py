@@ -1,6 +1,10 @@
 """The learner loop: roll out H steps through an env group, update with PPO, log, checkpoint.
 
-The env group (`reset()`, `step(actions) -> StepBatch`, `spec`) may be local or remote; nothing here knows.
+The env group (`spec`, `reset()`, `send(actions, phase)`, `receive(phase) -> StepBatch`; see `EnvGroup`)
+may be local or remote; nothing here knows. With a pipelined group (phases > 1) each step runs phase by
+phase: receive a phase's observations, infer its actions, send them, and go on to the next phase while the
+simulators step this one. The learning is the same as with one phase: every env sees the same policy, the
+same noise (drawn once per step for all envs) and lands in the same storage slots.
 Checkpoints are written atomically and hold everything a bitwise-exact resume needs: weights, optimizer,
 normalizers, RNG states, the rollout carry (last observation, LSTM states, episode starts), the env's own
 state when it can give one, iteration and curriculum state.
@@ -21,7 +25,7 @@ from disagg.rl.models import ModelCfg, Policy
 from disagg.rl.ppo import PPO, PPOCfg
 from disagg.rl.storage import RolloutStorage
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 
 
 @dataclass
@@ -100,50 +104,84 @@ class Learner:
     self.ppo = PPO(self.policy, cfg.ppo, self.device, collective)
     groups = tuple(dict.fromkeys((*self.policy.actor_groups, *self.policy.critic_groups)))
     cores = {"actor": self.policy.actor_core, "critic": self.policy.critic_core}
+    # A remote group receives straight into these (slot H holds the step after the rollout).
+    obs_buffers = envs.observation_slots(cfg.ppo.horizon + 1)
     self.storage = RolloutStorage(spec, groups, cfg.ppo.horizon, cfg.ppo.seq_len,
                                   {k: (c.layers, c.hidden) if c.lstm is not None else (0, 0) for k, c in cores.items()},
-                                  self.device)
+                                  self.device, blocks=envs.blocks, phases=envs.phases, obs_buffers=obs_buffers)
     # Action noise and mini-batch shuffling draw from separate streams, so that how the envs are split
     # over learners (which changes the shuffles) never changes the noise.
     self.generator = torch.Generator(device=self.device).manual_seed(seed)
     self.shuffle_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
     self.iteration = 0
-    self.obs = envs.reset()
+    self.obs = self._split_phases(envs.reset())  # per phase: {group: [its blocks, block_envs, ...]}
     self.state = self.policy.initial_state(spec.num_envs, self.device)
     self.starts = torch.ones(spec.num_envs, dtype=torch.bool, device=self.device)
 
-  def _sample(self, mean: torch.Tensor) -> torch.Tensor:
-    n = mean.shape[0]
-    noise = torch.randn((self.total_envs, mean.shape[1]), generator=self.generator, device=mean.device)
-    return mean + noise[self.env_offset:self.env_offset + n] * self.policy.log_std.exp()
+  def _split_phases(self, obs: dict[str, torch.Tensor]) -> list[dict[str, torch.Tensor]]:
+    """Full observations ([N, ...] or [blocks, block_envs, ...]) -> one dict per phase (views)."""
+    spec, storage = self.envs.spec, self.storage
+    blocked = {g: x if x.dim() == len(spec.group(g).shape) + 2 else x.unflatten(0, (storage.blocks, -1))
+               for g, x in obs.items()}
+    return [{g: x[p::storage.phases] for g, x in blocked.items()} for p in range(storage.phases)]
+
+  def _noise(self, action_dim: int) -> torch.Tensor:
+    """This step's action noise for this learner's envs, [N, A]: drawn for all learners' envs and sliced."""
+    n = self.envs.spec.num_envs
+    noise = torch.randn((self.total_envs, action_dim), generator=self.generator, device=self.device)
+    return noise[self.env_offset:self.env_offset + n]
 
   @torch.no_grad()
   def rollout(self) -> dict[str, float]:
     """H steps through the envs into the storage; returns episode statistics of the episodes that ended."""
-    cfg = self.cfg.ppo
+    cfg, storage, envs = self.cfg.ppo, self.storage, self.envs
+    phases, n = storage.phases, envs.spec.num_envs
     self.ppo.begin_rollout()
     returns, lengths, successes, terms = [], [], [], {}
-    for t in range(cfg.horizon):
-      mean, value_norm, next_state = self.policy.act(self.obs, self.state, self.starts)
-      actions = self._sample(mean)
-      log_prob = self.ppo.distribution(mean).log_prob(actions).sum(-1)
-      value = self.ppo.denormalize(value_norm)
-      self.storage.add(t, self.obs, self.state, self.starts, actions, mean, log_prob, value)
-      sent = actions.clamp(-cfg.clip_actions, cfg.clip_actions) if cfg.clip_actions > 0 else actions
-      batch = self.envs.step(sent)
+    std = self.policy.log_std.exp()
+
+    def outcome(t: int, p: int) -> None:
+      """Receive phase p's step t: rewards and dones into storage, its observations become current."""
+      batch = envs.receive(p)
+      value = storage.phase(storage.values[t], p).reshape(-1)
       reward = batch.reward.to(self.device) * cfg.reward_scale
       reward = reward + cfg.gamma * value * batch.truncated.to(self.device).float()
       done = batch.done.to(self.device)
-      self.storage.add_outcome(t, reward, done)
-      self.obs, self.state, self.starts = batch.obs, next_state, done
+      storage.add_outcome(t, reward, done, p)
+      self.obs[p] = batch.obs
+      storage.put(self.starts, done, p)
       if done.any():
         returns.append(batch.episode_return[done].float())
         lengths.append(batch.episode_length[done].float())
         successes.append(batch.episode_success[done].float())
       for name, v in batch.reward_terms.items():
-        terms[name] = terms.get(name, 0.0) + float(v.float().mean()) / cfg.horizon
-    _, next_value, _ = self.policy.act(self.obs, self.state, self.starts)
-    self.storage.compute_returns(self.ppo.denormalize(next_value), cfg.gamma, cfg.lam)
+        terms[name] = terms.get(name, 0.0) + float(v.float().sum()) / (n * cfg.horizon)
+
+    for t in range(cfg.horizon):
+      noise = self._noise(envs.spec.action_dim)
+      for p in range(phases):
+        if t > 0:
+          outcome(t - 1, p)
+        state = {k: tuple(storage.phase(x, p, 1).flatten(1, 2) for x in hc) for k, hc in self.state.items()}
+        starts = storage.phase(self.starts, p).flatten()
+        mean, value_norm, next_state = self.policy.act(self.obs[p], state, starts)
+        actions = mean + storage.phase(noise, p).flatten(0, 1) * std
+        log_prob = self.ppo.distribution(mean).log_prob(actions).sum(-1)
+        value = self.ppo.denormalize(value_norm)
+        storage.add(t, self.obs[p], state, starts, actions, mean, log_prob, value, p)
+        sent = actions.clamp(-cfg.clip_actions, cfg.clip_actions) if cfg.clip_actions > 0 else actions
+        envs.send(sent, p)
+        for k, hc in next_state.items():
+          for full, new in zip(self.state[k], hc):
+            storage.put(full, new, p, dim=1)
+    for p in range(phases):
+      outcome(cfg.horizon - 1, p)
+    next_value = torch.empty(n, device=self.device)
+    for p in range(phases):
+      state = {k: tuple(storage.phase(x, p, 1).flatten(1, 2) for x in hc) for k, hc in self.state.items()}
+      _, value_norm, _ = self.policy.act(self.obs[p], state, storage.phase(self.starts, p).flatten())
+      storage.put(next_value, value_norm, p)
+    storage.compute_returns(self.ppo.denormalize(next_value), cfg.gamma, cfg.lam)
     stats = {f"reward_terms/{k}": v for k, v in terms.items()}
     if returns:
       stats |= {"episode/return": float(torch.cat(returns).mean()),
@@ -180,7 +218,8 @@ class Learner:
     return {"version": CHECKPOINT_VERSION, "iteration": self.iteration, "policy": self.policy.state_dict(),
             "ppo": self.ppo.state_dict(), "rng": _rng_state(self.generator),
             "shuffle_rng": self.shuffle_generator.get_state(),
-            "carry": {"obs": self.obs, "state": self.state, "starts": self.starts}, "env": env_state,
+            "carry": {"obs": [{g: x.clone() for g, x in obs.items()} for obs in self.obs], "state": self.state,
+                      "starts": self.starts}, "env": env_state,
             "curriculum": curriculum, "spec": self.envs.spec.to_dict(),
             "groups": {"actor": self.policy.actor_groups, "critic": self.policy.critic_groups},
             "config": asdict(self.cfg)}
@@ -204,8 +243,9 @@ class Learner:
     if state["env"] is not None and hasattr(self.envs, "load_state_dict") and self.collective is None:
       self.envs.load_state_dict(state["env"])
       carry = state["carry"]
-      self.obs = {k: v.to(self.device) for k, v in carry["obs"].items()}
+      self.obs = [{g: x.to(self.device) for g, x in obs.items()} for obs in carry["obs"]]
       self.state = carry["state"]
       self.starts = carry["starts"]
     if state["curriculum"] and hasattr(self.envs, "load_curriculum_state"):
       self.envs.load_curriculum_state(state["curriculum"])
+

@@ -80,14 +80,15 @@ def mlp(sizes: list[int], activation=nn.ELU, last_activation: bool = True) -> nn
 
 
 class ImageEncoder(nn.Module):
-  """[N, C, H, W] (or [N, V, C, H, W] stereo) in env dtype -> [N, embedding] float."""
+  """[..., C, H, W] (or [..., V, C, H, W] stereo) in env dtype -> [N, embedding] float, N = the leading
+  dims' product (a received step may come as [sims, envs, ...] views)."""
 
   def __init__(self, spec: ObsSpec, cfg: ModelCfg) -> None:
     super().__init__()
     shape = spec.shape
     channels = shape[0] * shape[1] if len(shape) == 4 else shape[0]
     height, width = shape[-2:]
-    self.dtype, self.cfg = spec.dtype, cfg
+    self.dtype, self.cfg, self.shape = spec.dtype, cfg, tuple(shape)
     layers: list[nn.Module] = []
     for out in cfg.conv_channels:
       height = (height + 2 * (cfg.conv_kernel // 2) - cfg.conv_kernel) // cfg.conv_stride + 1
@@ -107,7 +108,7 @@ class ImageEncoder(nn.Module):
     return x.float()
 
   def _encode(self, x: torch.Tensor) -> torch.Tensor:
-    x = self.to_float(x)
+    x = self.to_float(x).reshape(-1, *self.shape)  # converted first: the float copy is the only one
     if x.dim() == 5:  # stereo views stacked as channels
       x = x.flatten(1, 2)
     with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16_encoder):
@@ -152,6 +153,7 @@ class Policy(nn.Module):
       spec.group(name)
     self.actor_groups, self.critic_groups = actor_groups, critic_groups
     self.image_groups = tuple(g for g in actor_groups if spec.group(g).is_image)
+    self.shapes = {g: spec.group(g).shape for g in (*actor_groups, *critic_groups)}
     self.vector_groups = tuple(dict.fromkeys(g for g in (*actor_groups, *critic_groups)
                                              if not spec.group(g).is_image))
     self.norms = nn.ModuleDict({g: RunningNorm(spec.group(g).shape, eps=cfg.obs_eps, clip=cfg.obs_clip) for g in self.vector_groups
@@ -180,7 +182,12 @@ class Policy(nn.Module):
       norm.update(obs[g], reduce)
 
   def _vector(self, obs: dict[str, torch.Tensor], groups) -> list[torch.Tensor]:
-    return [self.norms[g](obs[g].flatten(1)).flatten(1) if g in self.norms else obs[g].flatten(1) for g in groups]
+    """[N, size] per group; observations may have any leading dims (N = their product)."""
+    out = []
+    for g in groups:
+      x = obs[g].reshape(-1, *self.shapes[g])
+      out.append((self.norms[g](x) if g in self.norms else x).flatten(1))
+    return out
 
   def actor_features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
     """[N, actor_in]: image embeddings then normalized vectors; images may be batched over time."""

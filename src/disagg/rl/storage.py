@@ -3,6 +3,11 @@
 Memory is the point: observations stay in their env dtype (uint16 depth, uint8 RGB), LSTM states are kept
 only at the first step of each sequence (sequence length = horizon, or a divisor of it) and the done
 masks reset them inside a sequence, and mini-batches are index selections over environments.
+
+Envs come in blocks (see `EnvGroup`): observations are [H, blocks, block_envs, ...], so that a remote env
+group's receive buffers can be the observation buffers themselves (`obs_buffers`) and a step arrives in
+storage without a copy; everything else is [H, N, ...] with env i = block i // block_envs. A pipelined
+group's phase p owns blocks p, p + phases, ...; `add` and `add_outcome` take one phase at a time.
 """
 
 from __future__ import annotations
@@ -14,8 +19,10 @@ from disagg.envs.spec import EnvSpec
 
 class RolloutStorage:
   def __init__(self, spec: EnvSpec, groups: tuple[str, ...], horizon: int, seq_len: int,
-               state_shapes: dict[str, tuple[int, int]], device) -> None:
-    """`state_shapes`: core name -> (layers, hidden) of each recurrent core (0, 0 for none)."""
+               state_shapes: dict[str, tuple[int, int]], device, blocks: int = 1, phases: int = 1,
+               obs_buffers: dict[str, torch.Tensor] | None = None) -> None:
+    """`state_shapes`: core name -> (layers, hidden) of each recurrent core (0, 0 for none);
+    `obs_buffers`: group -> [>= horizon, blocks, block_envs, ...] to use instead of allocating."""
     if horizon < 1:
       raise ValueError(f"--ppo.horizon {horizon}: must be >= 1")
     if seq_len < 1 or horizon % seq_len:
@@ -23,11 +30,19 @@ class RolloutStorage:
     h, n, a = horizon, spec.num_envs, spec.action_dim
     self.horizon, self.seq_len, self.num_envs, self.device = h, seq_len, n, torch.device(device)
     self.num_seqs = h // seq_len
+    if n % blocks or blocks % phases:
+      raise ValueError(f"{n} envs in {blocks} blocks of {phases} phases: blocks must divide the envs and "
+                       f"phases the blocks")
+    self.blocks, self.block_envs, self.phases = blocks, n // blocks, phases
 
     def zeros(*shape, dtype=torch.float32):
       return torch.zeros(shape, dtype=dtype, device=self.device)
 
-    self.obs = {g: zeros(h, n, *spec.group(g).shape, dtype=spec.group(g).torch_dtype) for g in groups}
+    if obs_buffers is not None:
+      self.obs = {g: obs_buffers[g][:h] for g in groups}
+    else:
+      self.obs = {g: zeros(h, blocks, n // blocks, *spec.group(g).shape, dtype=spec.group(g).torch_dtype)
+                  for g in groups}
     self.actions = zeros(h, n, a)  # [H, N, A] sampled (unclipped) actions
     self.mean = zeros(h, n, a)  # [H, N, A] Gaussian mean at rollout (for the KL)
     self.log_prob = zeros(h, n)
@@ -51,26 +66,38 @@ class RolloutStorage:
   def nbytes(self) -> int:
     return sum(t.numel() * t.element_size() for t in self.tensors())
 
+  def phase(self, x: torch.Tensor, phase: int, dim: int = 0) -> torch.Tensor:
+    """The part of x ([..., N at `dim`, ...]) that belongs to `phase`: [..., its blocks, block_envs, ...]."""
+    index = (slice(None),) * dim + (slice(phase, None, self.phases),)
+    return x.unflatten(dim, (self.blocks, self.block_envs))[index]
+
+  def put(self, x: torch.Tensor, value: torch.Tensor, phase: int, dim: int = 0) -> None:
+    """Write a phase's values (its envs flat at `dim`, sim-major) into their part of x."""
+    dst = self.phase(x, phase, dim)
+    dst.copy_(value.reshape(dst.shape))
+
   def add(self, t: int, obs: dict[str, torch.Tensor], state: dict[str, tuple[torch.Tensor, torch.Tensor]],
           starts: torch.Tensor, actions: torch.Tensor, mean: torch.Tensor, log_prob: torch.Tensor,
-          values: torch.Tensor) -> None:
-    """Record what the policy saw and did at step t (rewards and dones come with `add_outcome`)."""
+          values: torch.Tensor, phase: int = 0) -> None:
+    """Record what the policy saw and did at step t for one phase's envs (rewards and dones come with
+    `add_outcome`). Observations already received into this slot are not copied."""
     for g, buf in self.obs.items():
-      buf[t].copy_(obs[g])
+      dst = buf[t, phase::self.phases]
+      src = obs[g]
+      if src.data_ptr() != dst.data_ptr() or src.stride() != dst.stride():
+        dst.copy_(src.reshape(dst.shape))
     if t % self.seq_len == 0:
       s = t // self.seq_len
       for core, (h, c) in state.items():
-        self.states[core][0][s].copy_(h)
-        self.states[core][1][s].copy_(c)
-    self.starts[t] = starts
-    self.actions[t] = actions
-    self.mean[t] = mean
-    self.log_prob[t] = log_prob
-    self.values[t] = values
+        self.put(self.states[core][0][s], h, phase, dim=1)
+        self.put(self.states[core][1][s], c, phase, dim=1)
+    for buf, value in ((self.starts, starts), (self.actions, actions), (self.mean, mean), (self.log_prob, log_prob),
+                       (self.values, values)):
+      self.put(buf[t], value, phase)
 
-  def add_outcome(self, t: int, rewards: torch.Tensor, dones: torch.Tensor) -> None:
-    self.rewards[t] = rewards
-    self.dones[t] = dones
+  def add_outcome(self, t: int, rewards: torch.Tensor, dones: torch.Tensor, phase: int = 0) -> None:
+    self.put(self.rewards[t], rewards, phase)
+    self.put(self.dones[t], dones, phase)
 
   @torch.no_grad()
   def compute_returns(self, next_value: torch.Tensor, gamma: float, lam: float) -> None:
@@ -99,8 +126,10 @@ class RolloutStorage:
     def pick(x: torch.Tensor) -> torch.Tensor:
       return x.flatten(0, 1).index_select(0, sample_ids).unsqueeze(0)
 
+    t, env = sample_ids // self.num_envs, sample_ids % self.num_envs
+    block, index = env // self.block_envs, env % self.block_envs
     return {
-      "obs": {g: pick(x) for g, x in self.obs.items()},
+      "obs": {g: x[t, block, index].unsqueeze(0) for g, x in self.obs.items()},
       "actions": pick(self.actions), "mean": pick(self.mean), "log_prob": pick(self.log_prob),
       "values": pick(self.values), "advantages": pick(self.advantages), "returns": pick(self.returns),
       "starts": pick(self.starts), "states": {},
@@ -117,19 +146,21 @@ class RolloutStorage:
   def sequences(self, env_ids: torch.Tensor) -> dict:
     """The mini-batch of envs `env_ids` as B' = S * B sequences of length L (time-major, [L, B', ...])."""
     s, l, b = self.num_seqs, self.seq_len, len(env_ids)
+    block, index = env_ids // self.block_envs, env_ids % self.block_envs
 
-    def seq(x: torch.Tensor) -> torch.Tensor:
-      picked = x.index_select(1, env_ids)  # [H, B, ...]
-      return picked.view(s, l, b, *x.shape[2:]).transpose(0, 1).reshape(l, s * b, *x.shape[2:])
+    def seq(x: torch.Tensor, picked: torch.Tensor | None = None) -> torch.Tensor:
+      picked = x.index_select(1, env_ids) if picked is None else picked  # [H, B, ...]
+      return picked.view(s, l, b, *picked.shape[2:]).transpose(0, 1).reshape(l, s * b, *picked.shape[2:])
 
     def state(x: torch.Tensor) -> torch.Tensor:  # [S, layers, N, hidden] -> [layers, S * B, hidden]
       picked = x.index_select(2, env_ids)
       return picked.permute(1, 0, 2, 3).reshape(x.shape[1], s * b, x.shape[3])
 
     return {
-      "obs": {g: seq(x) for g, x in self.obs.items()},
+      "obs": {g: seq(x, x[:, block, index]) for g, x in self.obs.items()},
       "actions": seq(self.actions), "mean": seq(self.mean), "log_prob": seq(self.log_prob),
       "values": seq(self.values), "advantages": seq(self.advantages), "returns": seq(self.returns),
       "starts": seq(self.starts),
       "states": {core: (state(h), state(c)) for core, (h, c) in self.states.items()},
     }
+

@@ -38,6 +38,10 @@ def check_train_cfg(cfg: TrainCfg):
     raise ValueError(f"--iterations {cfg.iterations}: must be >= 1")
   if cfg.resume is not None and not Path(cfg.resume).is_file():
     raise ValueError(f"--resume {cfg.resume}: no such checkpoint")
+  pipeline = cfg.topology.pipeline
+  if cfg.num_envs % pipeline:
+    raise ValueError(f"--num-envs {cfg.num_envs} with --pipeline {pipeline}: each sim steps its envs in "
+                     f"{pipeline} equal parts, so --num-envs must be divisible by {pipeline}")
   return task_cfg
 
 

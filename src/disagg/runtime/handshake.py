@@ -35,7 +35,7 @@ def _recv_bytes(src: int, device) -> bytes:
 
 
 def spec_difference(reference: EnvSpec, other: EnvSpec) -> str | None:
-  """The first field in which `other` differs from `reference` (num_envs may differ), or None."""
+  """The first field in which `other` differs from `reference` (num_envs aside), or None."""
   if reference.names != other.names:
     return f"observation groups {other.names} (expected {reference.names})"
   for ref, got in zip(reference.obs, other.obs):
@@ -49,20 +49,26 @@ def spec_difference(reference: EnvSpec, other: EnvSpec) -> str | None:
   return None
 
 
-def sim_handshake(spec: EnvSpec, learner_rank: int, device) -> None:
-  """Send this sim's spec; raise HandshakeError if the learner refuses the run."""
-  _send_bytes(json.dumps(spec.to_dict()).encode(), learner_rank, device)
+def sim_handshake(spec: EnvSpec, learner_rank: int, device, phases: int = 1) -> None:
+  """Send this sim's spec (of one pipeline phase's envs) and phase count; raise HandshakeError if refused."""
+  _send_bytes(json.dumps({**spec.to_dict(), "phases": phases}).encode(), learner_rank, device)
   verdict = _recv_bytes(learner_rank, device).decode()
   if verdict:
     raise HandshakeError(verdict)
 
 
-def learner_handshake(sim_ranks: tuple[int, ...], device) -> list[EnvSpec]:
-  """Receive every sim's spec, check them against the first, answer all; raise on a mismatch."""
-  specs = [EnvSpec.from_dict(json.loads(_recv_bytes(r, device))) for r in sim_ranks]
+def learner_handshake(sim_ranks: tuple[int, ...], device, phases: int = 1) -> list[EnvSpec]:
+  """Receive every sim's spec, check them against the first (and the same env count and pipeline phases,
+  so that every message has one layout), answer all; raise on a mismatch."""
+  sent = [json.loads(_recv_bytes(r, device)) for r in sim_ranks]
+  specs = [EnvSpec.from_dict(d) for d in sent]
   problems = []
-  for rank, spec in zip(sim_ranks[1:], specs[1:]):
+  for rank, d, spec in zip(sim_ranks, sent, specs):
     diff = spec_difference(specs[0], spec)
+    if diff is None and spec.num_envs != specs[0].num_envs:
+      diff = f"num_envs {spec.num_envs} per phase (expected {specs[0].num_envs}; every sim of a learner runs as many)"
+    if d.get("phases", 1) != phases:
+      diff = f"pipeline phases {d.get('phases', 1)} (the learner runs --pipeline {phases})"
     if diff is not None:
       problems.append(f"sim rank {rank} refused at the handshake: {diff}, as sim rank {sim_ranks[0]} sends")
   verdict = "; ".join(problems)

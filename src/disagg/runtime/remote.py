@@ -1,8 +1,11 @@
 """`RemoteEnvs`: the env-group interface on a learner, over the simulator ranks it serves.
 
-Each step sends one action message to every sim and receives one step message from every sim, all
-concurrently; a sim that reports an error, dies, or sends nothing within the step timeout raises
-`SimulatorError` naming its rank, so the learner can checkpoint and exit instead of hanging.
+Envs are laid out as blocks, one per (sim, pipeline phase): block `s * phases + p` holds the envs sim s
+steps in phase p. Each step of a phase sends one action message to every sim and receives one step
+message from every sim, all concurrently, into a `wire.Ring` whose observation fields are the learner's
+storage (see `observation_slots`): a received step is unpacked as views, never copied. A sim that reports
+an error, dies, or sends nothing within the step timeout raises `SimulatorError` naming its rank, so the
+learner can checkpoint and exit instead of hanging.
 """
 
 from __future__ import annotations
@@ -12,36 +15,59 @@ from datetime import timedelta
 import torch
 import torch.distributed as dist
 
-from disagg.envs.spec import EnvGroupError, EnvSpec, StepBatch
+from disagg.envs.spec import EnvGroup, EnvGroupError, EnvSpec, StepBatch
 from disagg.runtime import wire
 from disagg.runtime.handshake import learner_handshake
+
+_SMALL_FIELDS = ("reward", "terminated", "truncated", "episode_return", "episode_length", "episode_success")
 
 
 class SimulatorError(EnvGroupError):
   """A simulator failed; the message names its rank and what happened."""
 
 
-class RemoteEnvs:
-  def __init__(self, sim_ranks: tuple[int, ...], device, comm_device, step_timeout: float) -> None:
-    self.sim_ranks, self.device = sim_ranks, torch.device(device)
+class RemoteEnvs(EnvGroup):
+  def __init__(self, sim_ranks: tuple[int, ...], device, comm_device, step_timeout: float, phases: int = 1) -> None:
+    self.sim_ranks, self.device, self.phases = tuple(sim_ranks), torch.device(device), phases
     self.comm_device = torch.device(comm_device)
     self.timeout = timedelta(seconds=step_timeout)
-    self.sim_specs = learner_handshake(sim_ranks, self.comm_device)
-    first = self.sim_specs[0]
-    self.spec = EnvSpec(obs=first.obs, action_dim=first.action_dim, num_envs=sum(s.num_envs for s in self.sim_specs),
+    self.sim_specs = learner_handshake(self.sim_ranks, self.comm_device, phases)
+    first = self.sim_specs[0]  # the handshake made every sim's spec (per phase) the same
+    self.spec = EnvSpec(obs=first.obs, action_dim=first.action_dim, num_envs=first.num_envs * self.blocks,
                         episode_length=first.episode_length, reward_terms=first.reward_terms)
-    self.step_layouts = [wire.step_layout(s) for s in self.sim_specs]
-    self.action_layouts = [wire.action_layout(s) for s in self.sim_specs]
-    self.step_buffers = [lay.buffer(self.comm_device) for lay in self.step_layouts]
-    self.action_buffers = [lay.buffer(self.comm_device) for lay in self.action_layouts]
-    self.step_views = [lay.views(b) for lay, b in zip(self.step_layouts, self.step_buffers)]
-    self.action_views = [lay.views(b) for lay, b in zip(self.action_layouts, self.action_buffers)]
-    bounds = [0]
-    for s in self.sim_specs:
-      bounds.append(bounds[-1] + s.num_envs)
-    self.slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-    self.steps = 0
-    self._reset_obs = self._receive_all()
+    self.ring = wire.Ring(wire.step_layout(first), self.blocks, 2, self.comm_device)
+    self.actions = wire.Ring(wire.action_layout(first), self.blocks, 1, self.comm_device)
+    self.steps = [0] * phases  # steps sent to each phase
+    self._sends: list[list] = [[] for _ in range(phases)]
+    self._recvs: list[list] = [[] for _ in range(phases)]
+    for p in range(phases):  # each sim sends its phases' reset observations first, into slot 0
+      self._post_receive(p, 0)
+    for p in range(phases):
+      self._wait(self._recvs[p], "reset observations")
+      self._check_errors(p, 0)
+
+  @property
+  def blocks(self) -> int:
+    return len(self.sim_ranks) * self.phases
+
+  def _blocks_of(self, phase: int) -> range:
+    return range(phase, self.blocks, self.phases)
+
+  def _rank_of(self, block: int) -> int:
+    return self.sim_ranks[block // self.phases]
+
+  def _slot(self, step: int) -> int:
+    return 0 if step == 0 else 1 + (step - 1) % (self.ring.slots - 1)
+
+  def observation_slots(self, slots: int) -> dict[str, torch.Tensor] | None:
+    if self.comm_device != self.device:  # the ring lives where the transport can write (gloo: CPU)
+      return None
+    if any(self.steps):
+      raise RuntimeError("observation_slots must be bound before the first step")
+    ring = wire.Ring(self.ring.layout, self.blocks, slots, self.comm_device)
+    ring.buffer[0].copy_(self.ring.buffer[0])  # the reset observations
+    self.ring = ring
+    return {o.name: ring.field(f"obs/{o.name}") for o in self.spec.obs}
 
   def _fault(self, rank: int, what: str, err: Exception) -> SimulatorError:
     return SimulatorError(f"sim rank {rank}: no {what} within {self.timeout.total_seconds():g} s "
@@ -50,59 +76,81 @@ class RemoteEnvs:
   def _post(self, op, buf: torch.Tensor, rank: int, what: str):
     """Start a send or receive with `rank`; a broken connection is reported as that sim's fault."""
     try:
-      return op(buf, rank)
+      return rank, op(buf, rank)
     except RuntimeError as err:
       raise self._fault(rank, what, err) from err
 
-  def _wait(self, works, what: str) -> None:
-    for rank, work in zip(self.sim_ranks, works):
+  def _wait(self, works: list, what: str) -> None:
+    for rank, work in works:
       try:
         work.wait(timeout=self.timeout)
       except RuntimeError as err:
         raise self._fault(rank, what, err) from err
+    works.clear()
 
-  def _receive_all(self) -> StepBatch:
-    works = [self._post(dist.irecv, buf, r, "step message") for buf, r in zip(self.step_buffers, self.sim_ranks)]
-    self._wait(works, "step message")
-    for rank, views in zip(self.sim_ranks, self.step_views):
-      error = wire.read_error(views)
+  def _post_receive(self, phase: int, slot: int) -> None:
+    self._recvs[phase] = [self._post(dist.irecv, self.ring.message(slot, b), self._rank_of(b), "step message")
+                          for b in self._blocks_of(phase)]
+
+  def _check_errors(self, phase: int, slot: int) -> None:
+    for b in self._blocks_of(phase):
+      error = wire.read_error(self.ring.views(slot, b))
       if error is not None:
-        raise SimulatorError(f"sim rank {rank} failed: {error}")
-    parts = [wire.unpack_step(v, s) for v, s in zip(self.step_views, self.sim_specs)]
-    return _concat(parts, self.device)
+        raise SimulatorError(f"sim rank {self._rank_of(b)} failed: {error}")
+
+  def _batch(self, phase: int, slot: int) -> StepBatch:
+    """The phase's step as views of the ring slot: observations [sims, block_envs, ...]; the small
+    per-env fields flattened to [envs of the phase] (a copy of a few bytes per env)."""
+    blocks = slice(phase, None, self.phases)
+
+    def flat(name: str) -> torch.Tensor:
+      return self.ring.field(name)[slot, blocks].reshape(-1).to(self.device)
+
+    obs = {o.name: self.ring.field(f"obs/{o.name}")[slot, blocks].to(self.device) for o in self.spec.obs}
+    terms = self.ring.field("reward_terms")[slot, blocks]  # [sims, terms, envs]
+    return StepBatch(obs=obs, **{name: flat(name) for name in _SMALL_FIELDS},
+                     reward_terms={t: terms[:, i].reshape(-1).to(self.device)
+                                   for i, t in enumerate(self.spec.reward_terms)})
 
   def reset(self) -> dict[str, torch.Tensor]:
-    return self._reset_obs.obs
+    """Observations after reset, [blocks, block_envs, ...]."""
+    return {o.name: self.ring.field(f"obs/{o.name}")[0].to(self.device) for o in self.spec.obs}
+
+  def send(self, actions: torch.Tensor, phase: int = 0) -> None:
+    """Send phase `phase`'s actions ([sims * block_envs, A], sim-major) and post the receive of its step."""
+    if self._sends[phase] or self._recvs[phase]:
+      raise RuntimeError(f"phase {phase}: send called twice without a receive in between")
+    self.steps[phase] += 1
+    n = self.spec.num_envs // self.blocks
+    for i, b in enumerate(self._blocks_of(phase)):
+      views = self.actions.views(0, b)
+      views["header"].copy_(torch.tensor([wire.COMMAND_STEP, self.steps[phase]]))
+      views["actions"].copy_(actions[i * n:(i + 1) * n])
+      self._sends[phase].append(self._post(dist.isend, self.actions.message(0, b), self._rank_of(b),
+                                           "acceptance of its actions"))
+    self._post_receive(phase, self._slot(self.steps[phase]))
+
+  def receive(self, phase: int = 0) -> StepBatch:
+    slot = self._slot(self.steps[phase])
+    self._wait(self._recvs[phase], "step message")
+    self._check_errors(phase, slot)
+    self._wait(self._sends[phase], "acceptance of its actions")
+    return self._batch(phase, slot)
 
   def step(self, actions: torch.Tensor) -> StepBatch:
-    self.steps += 1
-    sends = []
-    for rank, views, buf, part in zip(self.sim_ranks, self.action_views, self.action_buffers, self.slices):
-      views["header"].copy_(torch.tensor([wire.COMMAND_STEP, self.steps]))
-      views["actions"].copy_(actions[part])
-      sends.append(self._post(dist.isend, buf, rank, "acceptance of its actions"))
-    batch = self._receive_all()
-    self._wait(sends, "acceptance of its actions")
-    return batch
+    """Every phase in turn (no overlap); observations [blocks, block_envs, ...] when there is one phase."""
+    if self.phases == 1:
+      self.send(actions)
+      return self.receive()
+    raise RuntimeError("a pipelined RemoteEnvs is driven phase by phase with send() and receive()")
 
   def close(self) -> None:
     """Tell every sim to stop (best effort: a dead sim cannot listen)."""
-    for rank, views, buf in zip(self.sim_ranks, self.action_views, self.action_buffers):
-      views["header"].copy_(torch.tensor([wire.COMMAND_STOP, self.steps]))
+    stop = max(self.steps) + 1
+    for b in self._blocks_of(0):
+      views = self.actions.views(0, b)
+      views["header"].copy_(torch.tensor([wire.COMMAND_STOP, stop]))
       try:
-        dist.isend(buf, dst=rank).wait(timeout=self.timeout)
+        dist.isend(self.actions.message(0, b), dst=self._rank_of(b)).wait(timeout=self.timeout)
       except RuntimeError:
         continue
-
-
-def _concat(parts: list[StepBatch], device) -> StepBatch:
-  """One StepBatch over all sims (the one copy from the receive buffers, onto the learner's device)."""
-  def cat(xs):
-    return torch.cat([x.to(device, non_blocking=True) for x in xs]) if len(xs) > 1 else xs[0].to(device, copy=True)
-
-  return StepBatch(obs={k: cat([p.obs[k] for p in parts]) for k in parts[0].obs},
-                   reward=cat([p.reward for p in parts]), terminated=cat([p.terminated for p in parts]),
-                   truncated=cat([p.truncated for p in parts]), episode_return=cat([p.episode_return for p in parts]),
-                   episode_length=cat([p.episode_length for p in parts]),
-                   episode_success=cat([p.episode_success for p in parts]),
-                   reward_terms={k: cat([p.reward_terms[k] for p in parts]) for k in parts[0].reward_terms})

@@ -35,12 +35,14 @@ def run_rank(cfg) -> int:
   try:
     if here.role == "sim":
       global_sim = here.learner_index * topo.sims + here.sim_index
-      envs = make_env_group(cfg.task, n, here.device, cfg.seed, task_cfg=task_cfg, env_offset=global_sim * n)
-      run_sim(envs, here.learner_rank, comm_device)
+      part = n // topo.pipeline  # one env group per pipeline phase, consecutive envs
+      groups = [make_env_group(cfg.task, part, here.device, cfg.seed, task_cfg=task_cfg,
+                               env_offset=global_sim * n + p * part) for p in range(topo.pipeline)]
+      run_sim(groups, here.learner_rank, comm_device)
       return 0
     per_learner = n * topo.sims if topo.sims > 0 else n
     if here.role == "learner":
-      envs = RemoteEnvs(here.sim_ranks, here.device, comm_device, topo.step_timeout)
+      envs = RemoteEnvs(here.sim_ranks, here.device, comm_device, topo.step_timeout, phases=topo.pipeline)
     else:
       envs = make_env_group(cfg.task, n, here.device, cfg.seed, task_cfg=task_cfg, env_offset=here.learner_index * n)
     collective = Collective(learner_group, comm_device) if topo.learners > 1 else None

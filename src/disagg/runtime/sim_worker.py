@@ -3,6 +3,9 @@
     send spec; send reset observations
     loop: receive actions -> env.step -> pack -> send       (until the learner says stop)
 
+With `--pipeline 2` the sim holds its envs as two groups and runs that loop over them in turn, so the
+learner's inference on one half overlaps the stepping of the other.
+
 An exception inside the env is sent to the learner as an error message (so it can name it) before this
 rank exits non-zero; a learner that disappears makes the receive fail instead of hanging.
 """
@@ -18,28 +21,35 @@ from disagg.runtime import wire
 from disagg.runtime.handshake import sim_handshake
 
 
-def run_sim(envs, learner_rank: int, comm_device) -> int:
-  """Serve `envs` to the learner until it stops the run; returns the number of steps served."""
+def run_sim(groups, learner_rank: int, comm_device) -> int:
+  """Serve env `groups` (one per pipeline phase, stepped in turn) to the learner until it stops the run;
+  returns the number of steps served."""
   comm_device = torch.device(comm_device)
-  spec = envs.spec
-  sim_handshake(spec, learner_rank, comm_device)
+  groups = list(groups) if isinstance(groups, (list, tuple)) else [groups]
+  spec = groups[0].spec
+  sim_handshake(spec, learner_rank, comm_device, phases=len(groups))
   step_layout, action_layout = wire.step_layout(spec), wire.action_layout(spec)
-  out_buf, in_buf = step_layout.buffer(comm_device), action_layout.buffer(comm_device)
-  out, inp = step_layout.views(out_buf), action_layout.views(in_buf)
-  wire.pack_reset(out, spec, envs.reset())
-  dist.send(out_buf, dst=learner_rank)
+  out_bufs = [step_layout.buffer(comm_device) for _ in groups]
+  in_buf = action_layout.buffer(comm_device)
+  outs, inp = [step_layout.views(b) for b in out_bufs], action_layout.views(in_buf)
+  sends = []
+  for envs, out, buf in zip(groups, outs, out_bufs):
+    wire.pack_reset(out, spec, envs.reset())
+    sends.append(dist.isend(buf, dst=learner_rank))
   steps = 0
   while True:
-    dist.recv(in_buf, src=learner_rank)
-    command, _ = inp["header"].tolist()
-    if command == wire.COMMAND_STOP:
-      return steps
-    steps += 1
-    try:
-      batch = envs.step(inp["actions"].to(envs.device))
-      wire.pack_step(out, spec, batch, steps)
-    except Exception as err:
-      wire.pack_error(out, steps, f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=3)}")
-      dist.send(out_buf, dst=learner_rank)
-      raise
-    dist.send(out_buf, dst=learner_rank)
+    for phase, (envs, out, buf) in enumerate(zip(groups, outs, out_bufs)):
+      dist.recv(in_buf, src=learner_rank)
+      command, _ = inp["header"].tolist()
+      if command == wire.COMMAND_STOP:
+        return steps
+      sends[phase].wait()  # this phase's last message is out: its buffer may be rewritten
+      steps += phase == 0
+      try:
+        batch = envs.step(inp["actions"].to(envs.device))
+        wire.pack_step(out, spec, batch, steps)
+      except Exception as err:
+        wire.pack_error(out, steps, f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=3)}")
+        dist.send(buf, dst=learner_rank)
+        raise
+      sends[phase] = dist.isend(buf, dst=learner_rank)

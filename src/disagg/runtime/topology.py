@@ -30,6 +30,9 @@ class TopologyCfg:
   """Seconds a learner waits for a simulator's step before it checkpoints and exits."""
   idle_timeout: float = 1800.0
   """Seconds a simulator waits for its learner's next actions (the PPO update runs in between)."""
+  pipeline: int = 1
+  """Parts each sim steps its envs in, in turn, so the learner infers on one while the sims step the
+  other (2 overlaps them; 1 is off). Needs --sims > 0 and --num-envs divisible by it."""
   master_port: int = 0
   """TCP port of the rendezvous when `disagg train` launches the ranks itself (0: any free port)."""
 
@@ -38,6 +41,11 @@ class TopologyCfg:
       raise ValueError(f"--sims {self.sims}: must be >= 0")
     if self.learners < 1:
       raise ValueError(f"--learners {self.learners}: must be >= 1")
+    if self.pipeline < 1:
+      raise ValueError(f"--pipeline {self.pipeline}: must be >= 1 (1: off, 2: overlap two halves)")
+    if self.pipeline > 1 and self.sims == 0:
+      raise ValueError(f"--pipeline {self.pipeline}: needs simulator ranks (--sims > 0); colocated training "
+                       f"steps and infers in one process")
     if self.step_timeout <= 0:
       raise ValueError(f"--step-timeout {self.step_timeout}: must be > 0")
     if self.idle_timeout <= 0:
@@ -123,5 +131,7 @@ def describe(cfg: TopologyCfg, num_envs_per_sim: int, num_gpus: int = 0) -> str:
     p = placement(r, cfg.world_size, cfg, num_gpus)
     envs = num_envs_per_sim if p.role != "learner" else num_envs_per_sim * len(p.sim_ranks)
     what = "envs" if p.role != "learner" else "envs served"
+    if p.role == "sim" and cfg.pipeline > 1:
+      what += f" ({cfg.pipeline} x {num_envs_per_sim // cfg.pipeline}, pipelined)"
     rows.append(f"  rank {r:>3}  {p.role:<9}  learner {p.learner_rank:>3}  {p.device:<8}  {envs} {what}")
   return "\n".join(rows)

@@ -5,6 +5,11 @@ counter, error length), an error text area, then every observation group in its 
 uint16), reward, terminated, truncated and the finished-episode statistics, each 8-byte aligned.
 Learner -> sim ("action"): a header (command, step counter) and the actions. `views` gives tensors that
 alias the buffer, so unpacking copies nothing.
+
+A learner receives into a `Ring`: [slots, blocks, message bytes], one message per block (a simulator, or
+one pipeline half of it) per slot. Because every message has the same layout, each field over all slots
+and blocks is one strided view ([slots, blocks, envs, ...]); the learner's storage uses those views as
+its observation buffers, so a received step is already in storage.
 """
 
 from __future__ import annotations
@@ -113,3 +118,26 @@ def unpack_step(views: dict[str, torch.Tensor], spec: EnvSpec) -> StepBatch:
                    episode_return=views["episode_return"], episode_length=views["episode_length"],
                    episode_success=views["episode_success"],
                    reward_terms={t: views["reward_terms"][i] for i, t in enumerate(spec.reward_terms)})
+
+
+class Ring:
+  """`slots` x `blocks` step messages of one layout in one buffer, with per-field views over all of them."""
+
+  def __init__(self, layout: Layout, blocks: int, slots: int, device) -> None:
+    if slots < 1 or blocks < 1:
+      raise ValueError(f"a ring of {slots} slots x {blocks} blocks: both must be >= 1")
+    self.layout, self.blocks, self.slots = layout, blocks, slots
+    self.buffer = torch.zeros(slots, blocks, layout.nbytes, dtype=torch.uint8, device=device)
+
+  def message(self, slot: int, block: int) -> torch.Tensor:
+    """The contiguous bytes of one message (what a receive fills)."""
+    return self.buffer[slot, block]
+
+  def views(self, slot: int, block: int) -> dict[str, torch.Tensor]:
+    return self.layout.views(self.buffer[slot, block])
+
+  def field(self, name: str) -> torch.Tensor:
+    """[slots, blocks, *shape] in the field's dtype, aliasing the ring (messages are 8-byte aligned)."""
+    f = self.layout.fields[name]
+    raw = self.buffer[:, :, f.offset:f.offset + f.nbytes]
+    return raw.view(f.dtype).view(self.slots, self.blocks, *f.shape)

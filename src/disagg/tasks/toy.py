@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
-from disagg.envs.spec import EnvSpec, ObsSpec, StepBatch
+from disagg.envs.spec import EnvGroup, EnvSpec, ObsSpec, StepBatch
 
 
 @dataclass
@@ -33,7 +33,7 @@ class ToyCfg:
   """Depth of the PixelReach background [mm]."""
 
 
-class _ToyEnvs:
+class _ToyEnvs(EnvGroup):
   """Shared bookkeeping: time step, running return, seeded generator, exact state for checkpoints."""
 
   def __init__(self, num_envs: int, episode_length: int, device: str, seed: int) -> None:
