@@ -139,10 +139,14 @@ class Learner:
     self.ppo.begin_rollout()
     returns, lengths, successes, terms = [], [], [], {}
     std = self.policy.log_std.exp()
+    waited = 0.0
 
     def outcome(t: int, p: int) -> None:
       """Receive phase p's step t: rewards and dones into storage, its observations become current."""
+      nonlocal waited
+      start = time.perf_counter()
       batch = envs.receive(p)
+      waited += time.perf_counter() - start
       value = storage.phase(storage.values[t], p).reshape(-1)
       reward = batch.reward.to(self.device) * cfg.reward_scale
       reward = reward + cfg.gamma * value * batch.truncated.to(self.device).float()
@@ -183,6 +187,7 @@ class Learner:
       storage.put(next_value, value_norm, p)
     storage.compute_returns(self.ppo.denormalize(next_value), cfg.gamma, cfg.lam)
     stats = {f"reward_terms/{k}": v for k, v in terms.items()}
+    stats["perf/receive_s"] = waited  # time in envs.receive: stepping (local) or waiting for the sims
     if returns:
       stats |= {"episode/return": float(torch.cat(returns).mean()),
                 "episode/length": float(torch.cat(lengths).mean()),
