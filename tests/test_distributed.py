@@ -68,6 +68,33 @@ def test_data_parallel_matches_one_process_within_allreduce_tolerance(tmp_path):
     torch.testing.assert_close(a[name].float(), b[name].float(), rtol=1e-5, atol=1e-5, msg=name)
 
 
+def test_multi_node_form_under_torchrun_matches_one_process(tmp_path):
+  """Two torchrun "nodes" on this machine, each 1 sim + 1 learner (the learners all-reduce): the same
+  training as one process with all the envs, within the tolerance of a floating-point all-reduce."""
+  from disagg.runtime.launch import free_port
+
+  one_batch = ["--learner.ppo.num-minibatches", "1"]
+  args = [*TOY, *one_batch, "--sims", "1", "--learners", "2", "--num-envs", "4", "--iterations", "3",
+          "--log-dir", str(tmp_path / "nodes")]
+  port = free_port()
+  nodes = [subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node-rank", str(r),
+                             "--nproc-per-node", "2", "--master-addr", "127.0.0.1", "--master-port", str(port),
+                             "-m", "disagg.train", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+           for r in range(2)]
+  try:
+    outs = [p.communicate(timeout=300) for p in nodes]
+  finally:
+    for p in nodes:
+      if p.poll() is None:
+        p.kill()
+  assert all(p.returncode == 0 for p in nodes), [err[-2000:] for _, err in outs]
+  whole = disagg("train", *TOY, *one_batch, "--num-envs", "8", "--iterations", "3", "--log-dir", str(tmp_path / "w"))
+  assert whole.returncode == 0, whole.stderr[-3000:]
+  a, b = params(tmp_path / "nodes" / "last.pt"), params(tmp_path / "w" / "last.pt")
+  for name in a:
+    torch.testing.assert_close(a[name].float(), b[name].float(), rtol=1e-5, atol=1e-5, msg=name)
+
+
 def test_disaggregated_depth_grasp_run(tmp_path):
   run = disagg("train", "--task", "Disagg-Grasp-KukaAllegro-Depth", "--sims", "2", "--num-envs", "8",
                "--resolution", "80x60", "--iterations", "2", "--device", "cpu", "--log-dir", str(tmp_path),
@@ -91,12 +118,13 @@ def _wait_for_events(log_dir: Path, seconds: float = 180) -> None:
   assert list(log_dir.glob("events.out.tfevents.*")), "the learner never started"
 
 
-def test_killed_simulator_makes_the_learner_checkpoint_and_exit_naming_it(tmp_path):
+@pytest.mark.parametrize("pipeline", [1, 2])
+def test_killed_simulator_makes_the_learner_checkpoint_and_exit_naming_it(tmp_path, pipeline):
   from disagg.runtime.launch import free_port
 
   log_dir = tmp_path / "run"
-  args = [*TOY, "--sims", "2", "--num-envs", "4", "--iterations", "100000", "--step-timeout", "10",
-          "--log-dir", str(log_dir)]
+  args = [*TOY, "--sims", "2", "--pipeline", str(pipeline), "--num-envs", "4", "--iterations", "100000",
+          "--step-timeout", "10", "--log-dir", str(log_dir)]
   procs = _ranks(args, 3, free_port())
   try:
     _wait_for_events(log_dir)
@@ -114,7 +142,8 @@ def test_killed_simulator_makes_the_learner_checkpoint_and_exit_naming_it(tmp_pa
       if p.poll() is None:
         p.kill()
   iteration = torch.load(log_dir / "last.pt", weights_only=False)["iteration"]
-  resumed = disagg("train", *TOY, "--sims", "2", "--num-envs", "4", "--iterations", str(iteration + 1),
+  resumed = disagg("train", *TOY, "--sims", "2", "--pipeline", str(pipeline), "--num-envs", "4",
+                   "--iterations", str(iteration + 1),
                    "--log-dir", str(log_dir), "--resume", str(log_dir / "last.pt"))
   assert resumed.returncode == 0, resumed.stderr[-3000:]
   assert torch.load(log_dir / "last.pt", weights_only=False)["iteration"] == iteration + 1
