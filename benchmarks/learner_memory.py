@@ -17,7 +17,7 @@ import time
 
 import torch
 
-from disagg.envs.spec import EnvSpec, ObsSpec
+from disagg.envs.spec import EnvGroup, EnvSpec, ObsSpec
 from disagg.rl import Learner, LearnerCfg, PPOCfg
 from disagg.rl.storage import RolloutStorage
 
@@ -31,7 +31,7 @@ def depth_spec(num_envs: int, height: int, width: int, image_dtype: str = "uint1
                  action_dim=ACTIONS, num_envs=num_envs, episode_length=600)
 
 
-class FakeDepthEnvs:
+class FakeDepthEnvs(EnvGroup):
   """Random observations of the Depth task's shapes, so the learner can run without a simulator."""
 
   def __init__(self, spec: EnvSpec, device) -> None:

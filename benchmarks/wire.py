@@ -80,7 +80,7 @@ def rank_main(rank: int, counts: list[int], reps: int, device: str) -> None:
     # The learner: RemoteEnvs receiving straight into the storage's observation buffers.
     envs = RemoteEnvs((1,), dev, dev, step_timeout=600)
     horizon = reps + 2
-    storage = RolloutStorage(s, s.names, horizon, 1, {}, dev, obs_buffers=envs.observation_slots(horizon + 1))
+    storage = RolloutStorage(s, s.names, horizon, 1, {}, dev, obs_buffers=envs.observation_slots(horizon + 1, dev))
     actions = torch.zeros(n, 11, device=dev)
 
     def packed(t):

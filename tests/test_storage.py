@@ -75,3 +75,12 @@ def test_a_ring_of_received_messages_is_the_storage_and_phases_land_in_their_blo
   assert storage.states["actor"][1][0, 0, :, 0].tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 0, 1, 1, 1]
   storage.add_outcome(0, torch.full((6,), 2.0), torch.ones(6, dtype=torch.bool), phase=1)
   assert storage.dones[0].tolist() == [False] * 3 + [True] * 3 + [False] * 3 + [True] * 3
+
+
+def test_obs_buffers_of_the_wrong_layout_are_refused():
+  spec = _depth_spec(8)
+  short = {"proprio": torch.zeros(3, 2, 4, 75)}  # 3 slots for a horizon of 4
+  with pytest.raises(ValueError, match=r"obs_buffers\[proprio\]: \(3, 2, 4, 75\)"):
+    RolloutStorage(spec, ("proprio",), 4, 2, {}, "cpu", blocks=2, obs_buffers=short)
+  with pytest.raises(ValueError, match="8 envs in 3 blocks"):
+    RolloutStorage(spec, ("proprio",), 4, 2, {}, "cpu", blocks=3)

@@ -16,6 +16,17 @@ IMAGE_DTYPES = ("uint16", "uint8")
 """Dtypes that mark an image group (never normalized, converted to float inside the model)."""
 
 
+def same_device(a, b) -> bool:
+  """Whether two device names are one device ('cuda' means the current CUDA device)."""
+  a, b = torch.device(a), torch.device(b)
+  if a.type != b.type:
+    return False
+  if a.type != "cuda" or a.index == b.index:
+    return True
+  current = torch.cuda.current_device() if torch.cuda.is_available() else 0
+  return (a.index if a.index is not None else current) == (b.index if b.index is not None else current)
+
+
 class EnvGroupError(RuntimeError):
   """An env group cannot go on (e.g. a remote simulator died); the message says which part and why."""
 
@@ -139,8 +150,8 @@ class EnvGroup:
     self._pending = None
     return batch
 
-  def observation_slots(self, slots: int) -> dict[str, torch.Tensor] | None:
-    """A group that can receive its observations straight into the learner's storage returns
+  def observation_slots(self, slots: int, device) -> dict[str, torch.Tensor] | None:
+    """A group that can receive its observations straight into storage on `device` returns
     {group: [slots, blocks, block_envs, ...]} views it writes step k's observations into (slot
     1 + (k - 1) % (slots - 1); slot 0 is the caller's), so nothing is copied on the way; None otherwise."""
     return None

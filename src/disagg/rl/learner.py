@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from disagg.envs.spec import EnvGroup
 from disagg.rl.models import ModelCfg, Policy
 from disagg.rl.ppo import PPO, PPOCfg
 from disagg.rl.storage import RolloutStorage
@@ -92,6 +93,9 @@ class Learner:
     """Data-parallel learners pass their `collective` and where their envs sit among all learners' envs
     (`env_offset`, `total_envs`): action noise is drawn for all envs and sliced, so any split of the envs
     over learners samples the same noise."""
+    if not isinstance(envs, EnvGroup):
+      raise TypeError(f"{type(envs).__name__} is not an env group: subclass disagg.envs.spec.EnvGroup "
+                      f"(spec, reset(), step(); send/receive come with it)")
     self.envs, self.cfg, self.device = envs, cfg, torch.device(device)
     self.collective = collective
     self.env_offset = env_offset
@@ -105,7 +109,7 @@ class Learner:
     groups = tuple(dict.fromkeys((*self.policy.actor_groups, *self.policy.critic_groups)))
     cores = {"actor": self.policy.actor_core, "critic": self.policy.critic_core}
     # A remote group receives straight into these (slot H holds the step after the rollout).
-    obs_buffers = envs.observation_slots(cfg.ppo.horizon + 1)
+    obs_buffers = envs.observation_slots(cfg.ppo.horizon + 1, self.device)
     self.storage = RolloutStorage(spec, groups, cfg.ppo.horizon, cfg.ppo.seq_len,
                                   {k: (c.layers, c.hidden) if c.lstm is not None else (0, 0) for k, c in cores.items()},
                                   self.device, blocks=envs.blocks, phases=envs.phases, obs_buffers=obs_buffers)
@@ -140,6 +144,10 @@ class Learner:
     returns, lengths, successes, terms = [], [], [], {}
     std = self.policy.log_std.exp()
     waited = 0.0
+    pending: list[dict | None] = [None] * phases  # each phase's next LSTM state, applied with its outcome
+
+    def phase_state(p: int) -> dict:
+      return {k: tuple(storage.phase(x, p, 1).flatten(1, 2) for x in hc) for k, hc in self.state.items()}
 
     def outcome(t: int, p: int) -> None:
       """Receive phase p's step t: rewards and dones into storage, its observations become current."""
@@ -152,6 +160,11 @@ class Learner:
       reward = reward + cfg.gamma * value * batch.truncated.to(self.device).float()
       done = batch.done.to(self.device)
       storage.add_outcome(t, reward, done, p)
+      # observation, state and starts move on together, so a checkpoint taken at any point is consistent
+      for k, hc in pending[p].items():
+        for full, new in zip(self.state[k], hc):
+          storage.put(full, new, p, dim=1)
+      pending[p] = None
       self.obs[p] = batch.obs
       storage.put(self.starts, done, p)
       if done.any():
@@ -166,7 +179,7 @@ class Learner:
       for p in range(phases):
         if t > 0:
           outcome(t - 1, p)
-        state = {k: tuple(storage.phase(x, p, 1).flatten(1, 2) for x in hc) for k, hc in self.state.items()}
+        state = phase_state(p)
         starts = storage.phase(self.starts, p).flatten()
         mean, value_norm, next_state = self.policy.act(self.obs[p], state, starts)
         actions = mean + storage.phase(noise, p).flatten(0, 1) * std
@@ -175,15 +188,12 @@ class Learner:
         storage.add(t, self.obs[p], state, starts, actions, mean, log_prob, value, p)
         sent = actions.clamp(-cfg.clip_actions, cfg.clip_actions) if cfg.clip_actions > 0 else actions
         envs.send(sent, p)
-        for k, hc in next_state.items():
-          for full, new in zip(self.state[k], hc):
-            storage.put(full, new, p, dim=1)
+        pending[p] = next_state
     for p in range(phases):
       outcome(cfg.horizon - 1, p)
     next_value = torch.empty(n, device=self.device)
     for p in range(phases):
-      state = {k: tuple(storage.phase(x, p, 1).flatten(1, 2) for x in hc) for k, hc in self.state.items()}
-      _, value_norm, _ = self.policy.act(self.obs[p], state, storage.phase(self.starts, p).flatten())
+      _, value_norm, _ = self.policy.act(self.obs[p], phase_state(p), storage.phase(self.starts, p).flatten())
       storage.put(next_value, value_norm, p)
     storage.compute_returns(self.ppo.denormalize(next_value), cfg.gamma, cfg.lam)
     stats = {f"reward_terms/{k}": v for k, v in terms.items()}
@@ -223,8 +233,9 @@ class Learner:
     return {"version": CHECKPOINT_VERSION, "iteration": self.iteration, "policy": self.policy.state_dict(),
             "ppo": self.ppo.state_dict(), "rng": _rng_state(self.generator),
             "shuffle_rng": self.shuffle_generator.get_state(),
-            "carry": {"obs": [{g: x.clone() for g, x in obs.items()} for obs in self.obs], "state": self.state,
-                      "starts": self.starts}, "env": env_state,
+            "carry": {"obs": [{g: x.clone() for g, x in obs.items()} for obs in self.obs],
+                      "state": {k: tuple(x.clone() for x in hc) for k, hc in self.state.items()},
+                      "starts": self.starts.clone()}, "env": env_state,
             "curriculum": curriculum, "spec": self.envs.spec.to_dict(),
             "groups": {"actor": self.policy.actor_groups, "critic": self.policy.critic_groups},
             "config": asdict(self.cfg)}
@@ -234,7 +245,7 @@ class Learner:
 
   def load(self, path: Path) -> None:
     state = torch.load(path, map_location=self.device, weights_only=False)
-    if state.get("version") != CHECKPOINT_VERSION:
+    if state.get("version") not in (1, CHECKPOINT_VERSION):
       raise ValueError(f"--resume {path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
     if state["spec"] != self.envs.spec.to_dict():
       raise ValueError(f"--resume {path}: the checkpoint's env spec differs from this run's "
@@ -248,7 +259,10 @@ class Learner:
     if state["env"] is not None and hasattr(self.envs, "load_state_dict") and self.collective is None:
       self.envs.load_state_dict(state["env"])
       carry = state["carry"]
-      self.obs = [{g: x.to(self.device) for g, x in obs.items()} for obs in carry["obs"]]
+      if isinstance(carry["obs"], dict):  # version 1: one dict of [N, ...]
+        self.obs = self._split_phases({g: x.to(self.device) for g, x in carry["obs"].items()})
+      else:
+        self.obs = [{g: x.to(self.device) for g, x in obs.items()} for obs in carry["obs"]]
       self.state = carry["state"]
       self.starts = carry["starts"]
     if state["curriculum"] and hasattr(self.envs, "load_curriculum_state"):

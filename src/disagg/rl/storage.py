@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from disagg.envs.spec import EnvSpec
+from disagg.envs.spec import EnvSpec, same_device
 
 
 class RolloutStorage:
@@ -39,6 +39,12 @@ class RolloutStorage:
       return torch.zeros(shape, dtype=dtype, device=self.device)
 
     if obs_buffers is not None:
+      for g in groups:
+        buf, want = obs_buffers[g], (blocks, n // blocks, *spec.group(g).shape)
+        if buf.shape[0] < h or tuple(buf.shape[1:]) != want or not same_device(buf.device, self.device) or \
+            buf.dtype != spec.group(g).torch_dtype:
+          raise ValueError(f"obs_buffers[{g}]: {tuple(buf.shape)} {buf.dtype} on {buf.device}; storage needs "
+                           f"[>= {h}, {', '.join(map(str, want))}] {spec.group(g).torch_dtype} on {self.device}")
       self.obs = {g: obs_buffers[g][:h] for g in groups}
     else:
       self.obs = {g: zeros(h, blocks, n // blocks, *spec.group(g).shape, dtype=spec.group(g).torch_dtype)

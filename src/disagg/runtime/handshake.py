@@ -64,13 +64,16 @@ def learner_handshake(sim_ranks: tuple[int, ...], device, phases: int = 1) -> li
   specs = [EnvSpec.from_dict(d) for d in sent]
   problems = []
   for rank, d, spec in zip(sim_ranks, sent, specs):
-    diff = spec_difference(specs[0], spec)
-    if diff is None and spec.num_envs != specs[0].num_envs:
-      diff = f"num_envs {spec.num_envs} per phase (expected {specs[0].num_envs}; every sim of a learner runs as many)"
+    diffs = [spec_difference(specs[0], spec)]
+    if spec.num_envs != specs[0].num_envs:
+      diffs.append(f"num_envs {spec.num_envs} per phase (expected {specs[0].num_envs}; every sim of a learner "
+                   f"runs as many)")
     if d.get("phases", 1) != phases:
-      diff = f"pipeline phases {d.get('phases', 1)} (the learner runs --pipeline {phases})"
-    if diff is not None:
-      problems.append(f"sim rank {rank} refused at the handshake: {diff}, as sim rank {sim_ranks[0]} sends")
+      diffs.append(f"pipeline phases {d.get('phases', 1)} (the learner runs --pipeline {phases})")
+    diffs = [x for x in diffs if x is not None]
+    if diffs:
+      problems.append(f"sim rank {rank} refused at the handshake: {'; '.join(diffs)}, as sim rank {sim_ranks[0]} "
+                      f"sends")
   verdict = "; ".join(problems)
   for rank in sim_ranks:
     _send_bytes(verdict.encode(), rank, device)

@@ -15,7 +15,7 @@ from datetime import timedelta
 import torch
 import torch.distributed as dist
 
-from disagg.envs.spec import EnvGroup, EnvGroupError, EnvSpec, StepBatch
+from disagg.envs.spec import EnvGroup, EnvGroupError, EnvSpec, StepBatch, same_device
 from disagg.runtime import wire
 from disagg.runtime.handshake import learner_handshake
 
@@ -59,8 +59,8 @@ class RemoteEnvs(EnvGroup):
   def _slot(self, step: int) -> int:
     return 0 if step == 0 else 1 + (step - 1) % (self.ring.slots - 1)
 
-  def observation_slots(self, slots: int) -> dict[str, torch.Tensor] | None:
-    if self.comm_device != self.device:  # the ring lives where the transport can write (gloo: CPU)
+  def observation_slots(self, slots: int, device) -> dict[str, torch.Tensor] | None:
+    if not (same_device(self.comm_device, self.device) and same_device(self.device, device)):  # the ring lives where the transport writes (gloo: CPU)
       return None
     if any(self.steps):
       raise RuntimeError("observation_slots must be bound before the first step")
@@ -88,6 +88,15 @@ class RemoteEnvs(EnvGroup):
         raise self._fault(rank, what, err) from err
     works.clear()
 
+  def _drain(self, works: list) -> None:
+    """Forget unfinished work after a failure (best effort), so later calls report the real error."""
+    for _, work in works:
+      try:
+        work.wait(timeout=timedelta(seconds=1))
+      except RuntimeError:
+        pass
+    works.clear()
+
   def _post_receive(self, phase: int, slot: int) -> None:
     self._recvs[phase] = [self._post(dist.irecv, self.ring.message(slot, b), self._rank_of(b), "step message")
                           for b in self._blocks_of(phase)]
@@ -113,7 +122,9 @@ class RemoteEnvs(EnvGroup):
                                    for i, t in enumerate(self.spec.reward_terms)})
 
   def reset(self) -> dict[str, torch.Tensor]:
-    """Observations after reset, [blocks, block_envs, ...]."""
+    """Observations after reset, [blocks, block_envs, ...] (views of slot 0: only before the first step)."""
+    if any(self.steps):
+      raise RuntimeError("RemoteEnvs.reset: the sims reset once, at start-up; their envs auto-reset after that")
     return {o.name: self.ring.field(f"obs/{o.name}")[0].to(self.device) for o in self.spec.obs}
 
   def send(self, actions: torch.Tensor, phase: int = 0) -> None:
@@ -131,10 +142,17 @@ class RemoteEnvs(EnvGroup):
     self._post_receive(phase, self._slot(self.steps[phase]))
 
   def receive(self, phase: int = 0) -> StepBatch:
+    """The phase's step. Its tensors are views of the receive ring (observations always; the small fields
+    when one block is the whole phase), valid until the ring comes round to this slot again: the next
+    send of this phase when no storage is bound, `slots - 1` steps later when one is. Copy to keep longer."""
     slot = self._slot(self.steps[phase])
-    self._wait(self._recvs[phase], "step message")
-    self._check_errors(phase, slot)
-    self._wait(self._sends[phase], "acceptance of its actions")
+    try:
+      self._wait(self._recvs[phase], "step message")
+      self._check_errors(phase, slot)
+      self._wait(self._sends[phase], "acceptance of its actions")
+    finally:
+      self._drain(self._recvs[phase])
+      self._drain(self._sends[phase])
     return self._batch(phase, slot)
 
   def step(self, actions: torch.Tensor) -> StepBatch:
