@@ -5,17 +5,21 @@ Each round trip: the learner sends one action message, the sim answers with one 
   packed:  the real path: `run_sim` packs a StepBatch into its step message and sends it; `RemoteEnvs`
            receives it straight into the storage's observation buffers (views, no copy) and the learner
            records rewards and dones
-  floor:   the same byte counts as single contiguous tensors, no packing, no unpacking
+  floor:   the same byte counts as single contiguous tensors, no packing, no unpacking (the issue's
+           definition; the sim sends the same unchanged buffer every time)
+  fresh:   the floor, but the sim rewrites its send buffer (one memcpy from another tensor) before each
+           send, as any simulator's new observations must be written somewhere
   memcpy:  an in-process copy of the step message's bytes
 Depth 160x120 (uint16) plus the Depth task's vector groups and reward terms.
 
-  python benchmarks/wire.py --num-envs 256 1024 4096 --reps 20
+  python benchmarks/wire.py --num-envs 256 1024 4096 --reps 20 --rounds 5
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -30,6 +34,9 @@ from disagg.runtime import wire
 from disagg.runtime.remote import RemoteEnvs
 from disagg.runtime.sim_worker import run_sim
 
+HORIZON = 16
+"""Storage steps (the ring has one slot more): the receive buffer cycles through them as in training."""
+WARMUP = HORIZON + 1
 TERMS = ("reach", "object_to_goal", "lift", "finger_curl", "action")
 
 
@@ -62,61 +69,69 @@ class FixedEnvs(EnvGroup):
     return self.batch
 
 
-def rank_main(rank: int, counts: list[int], reps: int, device: str) -> None:
+def rank_main(rank: int, counts: list[int], reps: int, rounds: int, device: str) -> None:
   dist.init_process_group("nccl" if device.startswith("cuda") else "gloo", rank=rank, world_size=2,
                           timeout=timedelta(seconds=600))
   dev = torch.device(f"cuda:{rank}") if device.startswith("cuda") else torch.device("cpu")
+
+  def timed(fn, first: int) -> float:
+    if dev.type == "cuda":
+      torch.cuda.synchronize()
+    start = time.perf_counter()
+    for t in range(first, first + reps):
+      fn(t)
+    if dev.type == "cuda":
+      torch.cuda.synchronize()
+    return (time.perf_counter() - start) / reps
+
   for n in counts:
     s = spec(n)
     step_bytes, action_bytes = wire.step_layout(s).nbytes, wire.action_layout(s).nbytes
     floor_step = torch.zeros(step_bytes, dtype=torch.uint8, device=dev)
     floor_action = torch.zeros(action_bytes, dtype=torch.uint8, device=dev)
-    if rank == 1:  # the simulator: the real sim loop (pack into its message, send) until told to stop
-      run_sim([FixedEnvs(s, dev)], 0, dev)
-      for _ in range(reps + 2):
-        dist.recv(floor_action, 0)
-        dist.send(floor_step, 0)
-      continue
-    # The learner: RemoteEnvs receiving straight into the storage's observation buffers.
-    envs = RemoteEnvs((1,), dev, dev, step_timeout=600)
-    horizon = reps + 2
-    storage = RolloutStorage(s, s.names, horizon, 1, {}, dev, obs_buffers=envs.observation_slots(horizon + 1, dev))
-    actions = torch.zeros(n, 11, device=dev)
+    fresh_source = torch.ones_like(floor_step)
+    results = {"packed": [], "floor": [], "fresh": [], "memcpy": []}
+    for _ in range(rounds):  # packed and floor alternate, so drifts of a shared machine hit both
+      if rank == 1:  # the simulator: the real sim loop (pack into its message, send) until told to stop
+        run_sim([FixedEnvs(s, dev)], 0, dev)
+        for _ in range(WARMUP + reps):
+          dist.recv(floor_action, 0)
+          dist.send(floor_step, 0)
+        for _ in range(WARMUP + reps):  # fresh: the bytes are rewritten before each send, as a sim's are
+          dist.recv(floor_action, 0)
+          floor_step.copy_(fresh_source)
+          dist.send(floor_step, 0)
+        continue
+      # The learner: RemoteEnvs receiving straight into the storage's observation buffers.
+      envs = RemoteEnvs((1,), dev, dev, step_timeout=600)
+      storage = RolloutStorage(s, s.names, HORIZON, 1, {}, dev,
+                               obs_buffers=envs.observation_slots(HORIZON + 1, dev))
+      actions = torch.zeros(n, 11, device=dev)
 
-    def packed(t):
-      envs.send(actions)
-      got = envs.receive()
-      storage.add_outcome(t, got.reward, got.done)
-      for g, buf in storage.obs.items():  # already there: the received views are the storage
-        assert got.obs[g].data_ptr() == buf[min(t + 1, horizon - 1)].data_ptr() or t + 1 >= horizon
+      def packed(t):
+        envs.send(actions)
+        got = envs.receive()
+        storage.add_outcome(t % HORIZON, got.reward, got.done)
+        if t % HORIZON < HORIZON - 1:  # already there: the received views are the storage
+          assert all(got.obs[g].data_ptr() == buf[t % HORIZON + 1].data_ptr() for g, buf in storage.obs.items())
 
-    def floor(t):
-      dist.send(floor_action, 1)
-      dist.recv(floor_step, 1)
+      def floor(t):
+        dist.send(floor_action, 1)
+        dist.recv(floor_step, 1)
 
-    results = {}
-    for name, fn in (("packed", packed), ("floor", floor)):
-      for t in range(2):
-        fn(t)
-      if dev.type == "cuda":
-        torch.cuda.synchronize()
-      start = time.perf_counter()
-      for t in range(2, reps + 2):
-        fn(t)
-      if dev.type == "cuda":
-        torch.cuda.synchronize()
-      results[name] = (time.perf_counter() - start) / reps
-      if name == "packed":
-        envs.close()
-    dst = torch.empty_like(floor_step)
-    start = time.perf_counter()
-    for _ in range(reps):
-      dst.copy_(floor_step)
-    if dev.type == "cuda":
-      torch.cuda.synchronize()
-    results["memcpy"] = (time.perf_counter() - start) / reps
-    print(f"| {n} | {step_bytes / 1e6:.1f} | {results['packed'] * 1e3:.2f} | {results['floor'] * 1e3:.2f} | "
-          f"{results['memcpy'] * 1e3:.2f} | {results['packed'] / results['floor']:.2f} |", flush=True)
+      for name, fn in (("packed", packed), ("floor", floor), ("fresh", floor)):
+        for t in range(WARMUP):  # every ring slot touched once, as after a first rollout
+          fn(t)
+        results[name].append(timed(fn, WARMUP))
+        if name == "packed":
+          envs.close()
+      dst = torch.empty_like(floor_step)
+      results["memcpy"].append(timed(lambda t: dst.copy_(floor_step), 0))
+    if rank == 0:
+      med = {k: statistics.median(v) for k, v in results.items()}
+      print(f"| {n} | {step_bytes / 1e6:.1f} | {med['packed'] * 1e3:.2f} | {med['floor'] * 1e3:.2f} | "
+            f"{med['fresh'] * 1e3:.2f} | {med['memcpy'] * 1e3:.2f} | {med['packed'] / med['floor']:.2f} | "
+            f"{med['packed'] / med['fresh']:.2f} |", flush=True)
   dist.destroy_process_group()
 
 
@@ -124,22 +139,26 @@ def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024, 4096])
   parser.add_argument("--reps", type=int, default=20)
+  parser.add_argument("--rounds", type=int, default=5, help="alternating packed / floor rounds (median)")
   parser.add_argument("--device", default="cpu", help="cpu (gloo) or cuda (NCCL, needs two GPUs)")
   parser.add_argument("--rank", type=int, default=None, help=argparse.SUPPRESS)
   args = parser.parse_args()
   if args.rank is not None:
-    rank_main(args.rank, args.num_envs, args.reps, args.device)
+    rank_main(args.rank, args.num_envs, args.reps, args.rounds, args.device)
     return
   from disagg.runtime.launch import free_port
 
   env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port())}
   backend = "NCCL" if args.device.startswith("cuda") else "gloo"
   print(f"wire round trip per step on {args.device} ({backend}, 2 ranks on this machine, {os.cpu_count()} cores), "
-        f"Depth 160x120, mean of {args.reps} after 2 warm-up")
-  print("| envs | step message MB | packed ms | transport floor ms | memcpy ms | packed / floor |")
-  print("|---|---|---|---|---|---|")
+        f"Depth 160x120; median over {args.rounds} rounds of the mean of {args.reps} after {WARMUP} warm-up "
+        f"(a ring of {HORIZON + 1} slots)")
+  print("| envs | step message MB | packed ms | transport floor ms | floor, fresh bytes ms | memcpy ms | "
+        "packed / floor | packed / fresh floor |")
+  print("|---|---|---|---|---|---|---|---|")
   sys.stdout.flush()
   cmd = [sys.executable, __file__, "--num-envs", *map(str, args.num_envs), "--reps", str(args.reps),
+         "--rounds", str(args.rounds),
          "--device", args.device, "--rank"]
   procs = [subprocess.Popen([*cmd, str(r)], env=env) for r in range(2)]
   for p in procs:

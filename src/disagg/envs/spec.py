@@ -16,6 +16,12 @@ IMAGE_DTYPES = ("uint16", "uint8")
 """Dtypes that mark an image group (never normalized, converted to float inside the model)."""
 
 
+def bits(x: torch.Tensor) -> torch.Tensor:
+  """x as a same-size dtype with fast kernels, for copies and gathers: PyTorch's uint16 copy is ~5x
+  slower than int16's on CPU (measured 0.76 vs 0.15 ms per 10 MB); other dtypes are returned as they are."""
+  return x.view(torch.int16) if x.dtype == torch.uint16 else x
+
+
 def same_device(a, b) -> bool:
   """Whether two device names are one device ('cuda' means the current CUDA device)."""
   a, b = torch.device(a), torch.device(b)

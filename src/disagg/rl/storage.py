@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from disagg.envs.spec import EnvSpec, same_device
+from disagg.envs.spec import EnvSpec, bits, same_device
 
 
 class RolloutStorage:
@@ -91,7 +91,7 @@ class RolloutStorage:
       dst = buf[t, phase::self.phases]
       src = obs[g]
       if src.data_ptr() != dst.data_ptr() or src.stride() != dst.stride():
-        dst.copy_(src.reshape(dst.shape))
+        bits(dst).copy_(bits(src).reshape(dst.shape))
     if t % self.seq_len == 0:
       s = t // self.seq_len
       for core, (h, c) in state.items():
@@ -135,7 +135,7 @@ class RolloutStorage:
     t, env = sample_ids // self.num_envs, sample_ids % self.num_envs
     block, index = env // self.block_envs, env % self.block_envs
     return {
-      "obs": {g: x[t, block, index].unsqueeze(0) for g, x in self.obs.items()},
+      "obs": {g: bits(x)[t, block, index].view(x.dtype).unsqueeze(0) for g, x in self.obs.items()},
       "actions": pick(self.actions), "mean": pick(self.mean), "log_prob": pick(self.log_prob),
       "values": pick(self.values), "advantages": pick(self.advantages), "returns": pick(self.returns),
       "starts": pick(self.starts), "states": {},
@@ -163,7 +163,7 @@ class RolloutStorage:
       return picked.permute(1, 0, 2, 3).reshape(x.shape[1], s * b, x.shape[3])
 
     return {
-      "obs": {g: seq(x, x[:, block, index]) for g, x in self.obs.items()},
+      "obs": {g: seq(x, bits(x)[:, block, index].view(x.dtype)) for g, x in self.obs.items()},
       "actions": seq(self.actions), "mean": seq(self.mean), "log_prob": seq(self.log_prob),
       "values": seq(self.values), "advantages": seq(self.advantages), "returns": seq(self.returns),
       "starts": seq(self.starts),

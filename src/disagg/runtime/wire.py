@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
-from disagg.envs.spec import DTYPES, EnvSpec, StepBatch
+from disagg.envs.spec import DTYPES, EnvSpec, StepBatch, bits
 
 ALIGN = 8
 ERROR_BYTES = 2048
@@ -82,7 +82,7 @@ def pack_step(views: dict[str, torch.Tensor], spec: EnvSpec, batch: StepBatch, s
   """Copy a StepBatch into a step message's views (status OK)."""
   views["header"].copy_(torch.tensor([STATUS_OK, step, 0, 0]))
   for o in spec.obs:
-    views[f"obs/{o.name}"].copy_(batch.obs[o.name])
+    bits(views[f"obs/{o.name}"]).copy_(bits(batch.obs[o.name]))
   for name in ("reward", "terminated", "truncated", "episode_return", "episode_length", "episode_success"):
     views[name].copy_(getattr(batch, name))
   for i, term in enumerate(spec.reward_terms):
@@ -94,7 +94,7 @@ def pack_reset(views: dict[str, torch.Tensor], spec: EnvSpec, obs: dict[str, tor
   for v in views.values():
     v.zero_()
   for o in spec.obs:
-    views[f"obs/{o.name}"].copy_(obs[o.name])
+    bits(views[f"obs/{o.name}"]).copy_(bits(obs[o.name]))
 
 
 def pack_error(views: dict[str, torch.Tensor], step: int, message: str) -> None:
