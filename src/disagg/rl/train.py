@@ -75,9 +75,10 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
         for key, value in stats.items():
           writer.add_scalar(key, value, learner.iteration)
       bar.update(1)
+      ended = "episode/return" in stats  # no episode may have ended yet in this rollout
       bar.set_postfix({"steps/s": f"{stats['perf/env_steps_per_s']:.0f}",
-                       "return": f"{stats.get('episode/return', float('nan')):.2f}",
-                       "success": f"{stats.get('episode/success', float('nan')):.2f}"})
+                       "return": f"{stats['episode/return']:.2f}" if ended else "-",
+                       "success": f"{stats['episode/success']:.2f}" if ended else "-"})
       if is_main and learner.iteration % cfg.learner.save_interval == 0:
         _save(learner, log_dir)
   except KeyboardInterrupt:
