@@ -23,29 +23,45 @@ def params(path: Path) -> dict:
   return torch.load(path, weights_only=False)["policy"]
 
 
-def test_two_simulators_match_one_process_bitwise(tmp_path):
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory):
+  """Policy parameters of one process with all 8 envs after 3 iterations, per extra flag set (trained once)."""
+  runs = {}
+
+  def get(*flags: str) -> dict:
+    if flags not in runs:
+      log_dir = tmp_path_factory.mktemp("whole")
+      whole = disagg("train", *TOY, *flags, "--num-envs", "8", "--iterations", "3", "--log-dir", str(log_dir))
+      assert whole.returncode == 0, whole.stderr[-3000:]
+      runs[flags] = params(log_dir / "last.pt")
+    return runs[flags]
+
+  return get
+
+
+def assert_close_params(a: dict, b: dict) -> None:
+  """Equal within the tolerance of a floating-point all-reduce."""
+  for name in a:
+    torch.testing.assert_close(a[name].float(), b[name].float(), rtol=1e-5, atol=1e-5, msg=name)
+
+
+def test_two_simulators_match_one_process_bitwise(tmp_path, one_process):
   split = disagg("train", *TOY, "--sims", "2", "--num-envs", "4", "--iterations", "3", "--log-dir", str(tmp_path / "s"))
   assert split.returncode == 0, split.stderr[-3000:]
   assert "rank   1  sim" in split.stdout and "8 envs served" in split.stdout
-  whole = disagg("train", *TOY, "--num-envs", "8", "--iterations", "3", "--log-dir", str(tmp_path / "w"))
-  assert whole.returncode == 0, whole.stderr[-3000:]
-  a, b = params(tmp_path / "s" / "last.pt"), params(tmp_path / "w" / "last.pt")
+  a, b = params(tmp_path / "s" / "last.pt"), one_process()
   for name in a:
     assert torch.equal(a[name], b[name]), name
 
 
-def test_pipelined_simulators_learn_the_same_as_one_process(tmp_path):
+def test_pipelined_simulators_learn_the_same_as_one_process(tmp_path, one_process):
   """--pipeline 2: each sim steps its envs in two halves, the learner infers phase by phase; the learning is
   the same (same noise, same storage slots), up to the floating-point effect of half-size forward batches."""
   split = disagg("train", *TOY, "--sims", "2", "--pipeline", "2", "--num-envs", "4", "--iterations", "3",
                  "--log-dir", str(tmp_path / "p"))
   assert split.returncode == 0, split.stderr[-3000:]
   assert "(2 x 2, pipelined)" in split.stdout
-  whole = disagg("train", *TOY, "--num-envs", "8", "--iterations", "3", "--log-dir", str(tmp_path / "w"))
-  assert whole.returncode == 0, whole.stderr[-3000:]
-  a, b = params(tmp_path / "p" / "last.pt"), params(tmp_path / "w" / "last.pt")
-  for name in a:
-    torch.testing.assert_close(a[name].float(), b[name].float(), rtol=1e-5, atol=1e-5, msg=name)
+  assert_close_params(params(tmp_path / "p" / "last.pt"), one_process())
   assert torch.load(tmp_path / "p" / "last.pt", weights_only=False)["iteration"] == 3
 
 
@@ -56,19 +72,15 @@ def test_pipeline_needs_simulators_and_divisible_envs():
   assert odd.returncode == 2 and "--num-envs 5 with --pipeline 2" in odd.stderr
 
 
-def test_data_parallel_matches_one_process_within_allreduce_tolerance(tmp_path):
+def test_data_parallel_matches_one_process_within_allreduce_tolerance(tmp_path, one_process):
   one_batch = ["--learner.ppo.num-minibatches", "1"]  # the same mini-batch contents on both sides
   dp = disagg("train", *TOY, *one_batch, "--learners", "2", "--num-envs", "4", "--iterations", "3",
               "--log-dir", str(tmp_path / "dp"))
   assert dp.returncode == 0, dp.stderr[-3000:]
-  whole = disagg("train", *TOY, *one_batch, "--num-envs", "8", "--iterations", "3", "--log-dir", str(tmp_path / "w"))
-  assert whole.returncode == 0, whole.stderr[-3000:]
-  a, b = params(tmp_path / "dp" / "last.pt"), params(tmp_path / "w" / "last.pt")
-  for name in a:
-    torch.testing.assert_close(a[name].float(), b[name].float(), rtol=1e-5, atol=1e-5, msg=name)
+  assert_close_params(params(tmp_path / "dp" / "last.pt"), one_process(*one_batch))
 
 
-def test_multi_node_form_under_torchrun_matches_one_process(tmp_path):
+def test_multi_node_form_under_torchrun_matches_one_process(tmp_path, one_process):
   """Two torchrun "nodes" on this machine, each 1 sim + 1 learner (the learners all-reduce): the same
   training as one process with all the envs, within the tolerance of a floating-point all-reduce."""
   from disagg.runtime.launch import free_port
@@ -88,11 +100,7 @@ def test_multi_node_form_under_torchrun_matches_one_process(tmp_path):
       if p.poll() is None:
         p.kill()
   assert all(p.returncode == 0 for p in nodes), [err[-2000:] for _, err in outs]
-  whole = disagg("train", *TOY, *one_batch, "--num-envs", "8", "--iterations", "3", "--log-dir", str(tmp_path / "w"))
-  assert whole.returncode == 0, whole.stderr[-3000:]
-  a, b = params(tmp_path / "nodes" / "last.pt"), params(tmp_path / "w" / "last.pt")
-  for name in a:
-    torch.testing.assert_close(a[name].float(), b[name].float(), rtol=1e-5, atol=1e-5, msg=name)
+  assert_close_params(params(tmp_path / "nodes" / "last.pt"), one_process(*one_batch))
 
 
 def test_disaggregated_depth_grasp_run(tmp_path):

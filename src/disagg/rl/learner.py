@@ -146,8 +146,10 @@ class Learner:
     waited = 0.0
     pending: list[dict | None] = [None] * phases  # each phase's next LSTM state, applied with its outcome
 
-    def phase_state(p: int) -> dict:
-      return {k: tuple(storage.phase(x, p, 1).flatten(1, 2) for x in hc) for k, hc in self.state.items()}
+    def carry(p: int) -> tuple[dict, torch.Tensor]:
+      """Phase p's LSTM states and episode starts, envs flat."""
+      state = {k: tuple(storage.phase(x, p, 1).flatten(1, 2) for x in hc) for k, hc in self.state.items()}
+      return state, storage.phase(self.starts, p).flatten()
 
     def outcome(t: int, p: int) -> None:
       """Receive phase p's step t: rewards and dones into storage, its observations become current."""
@@ -179,8 +181,7 @@ class Learner:
       for p in range(phases):
         if t > 0:
           outcome(t - 1, p)
-        state = phase_state(p)
-        starts = storage.phase(self.starts, p).flatten()
+        state, starts = carry(p)
         mean, value_norm, next_state = self.policy.act(self.obs[p], state, starts)
         actions = mean + storage.phase(noise, p).flatten(0, 1) * std
         log_prob = self.ppo.distribution(mean).log_prob(actions).sum(-1)
@@ -193,7 +194,7 @@ class Learner:
       outcome(cfg.horizon - 1, p)
     next_value = torch.empty(n, device=self.device)
     for p in range(phases):
-      _, value_norm, _ = self.policy.act(self.obs[p], phase_state(p), storage.phase(self.starts, p).flatten())
+      _, value_norm, _ = self.policy.act(self.obs[p], *carry(p))
       storage.put(next_value, value_norm, p)
     storage.compute_returns(self.ppo.denormalize(next_value), cfg.gamma, cfg.lam)
     stats = {f"reward_terms/{k}": v for k, v in terms.items()}

@@ -35,7 +35,7 @@ class RemoteEnvs(EnvGroup):
     first = self.sim_specs[0]  # the handshake made every sim's spec (per phase) the same
     self.spec = EnvSpec(obs=first.obs, action_dim=first.action_dim, num_envs=first.num_envs * self.blocks,
                         episode_length=first.episode_length, reward_terms=first.reward_terms)
-    self.ring = wire.Ring(wire.step_layout(first), self.blocks, 2, self.comm_device)
+    self._use_ring(wire.Ring(wire.step_layout(first), self.blocks, 2, self.comm_device))
     self.actions = wire.Ring(wire.action_layout(first), self.blocks, 1, self.comm_device)
     self.steps = [0] * phases  # steps sent to each phase
     self._sends: list[list] = [[] for _ in range(phases)]
@@ -60,14 +60,20 @@ class RemoteEnvs(EnvGroup):
     return 0 if step == 0 else 1 + (step - 1) % (self.ring.slots - 1)
 
   def observation_slots(self, slots: int, device) -> dict[str, torch.Tensor] | None:
-    if not (same_device(self.comm_device, self.device) and same_device(self.device, device)):  # the ring lives where the transport writes (gloo: CPU)
+    # the ring lives where the transport writes (gloo: the CPU), so it can be storage only there
+    if not (same_device(self.comm_device, self.device) and same_device(self.device, device)):
       return None
     if any(self.steps):
       raise RuntimeError("observation_slots must be bound before the first step")
     ring = wire.Ring(self.ring.layout, self.blocks, slots, self.comm_device)
     ring.buffer[0].copy_(self.ring.buffer[0])  # the reset observations
+    self._use_ring(ring)
+    return {o.name: self.fields[f"obs/{o.name}"] for o in self.spec.obs}
+
+  def _use_ring(self, ring: wire.Ring) -> None:
+    """Receive into `ring`; its per-field views are made once, not per step."""
     self.ring = ring
-    return {o.name: ring.field(f"obs/{o.name}") for o in self.spec.obs}
+    self.fields = {name: ring.field(name) for name in ring.layout.fields}
 
   def _fault(self, rank: int, what: str, err: Exception) -> SimulatorError:
     return SimulatorError(f"sim rank {rank}: no {what} within {self.timeout.total_seconds():g} s "
@@ -81,21 +87,15 @@ class RemoteEnvs(EnvGroup):
       raise self._fault(rank, what, err) from err
 
   def _wait(self, works: list, what: str) -> None:
-    for rank, work in works:
-      try:
-        work.wait(timeout=self.timeout)
-      except RuntimeError as err:
-        raise self._fault(rank, what, err) from err
-    works.clear()
-
-  def _drain(self, works: list) -> None:
-    """Forget unfinished work after a failure (best effort), so later calls report the real error."""
-    for _, work in works:
-      try:
-        work.wait(timeout=timedelta(seconds=1))
-      except RuntimeError:
-        pass
-    works.clear()
+    """Wait for `works`; they are forgotten either way, so after a failure later calls report the real error."""
+    try:
+      for rank, work in works:
+        try:
+          work.wait(timeout=self.timeout)
+        except RuntimeError as err:
+          raise self._fault(rank, what, err) from err
+    finally:
+      works.clear()
 
   def _post_receive(self, phase: int, slot: int) -> None:
     self._recvs[phase] = [self._post(dist.irecv, self.ring.message(slot, b), self._rank_of(b), "step message")
@@ -103,7 +103,7 @@ class RemoteEnvs(EnvGroup):
 
   def _check_errors(self, phase: int, slot: int) -> None:
     for b in self._blocks_of(phase):
-      error = wire.read_error(self.ring.views(slot, b))
+      error = wire.read_error({"header": self.fields["header"][slot, b], "error": self.fields["error"][slot, b]})
       if error is not None:
         raise SimulatorError(f"sim rank {self._rank_of(b)} failed: {error}")
 
@@ -113,10 +113,10 @@ class RemoteEnvs(EnvGroup):
     blocks = slice(phase, None, self.phases)
 
     def flat(name: str) -> torch.Tensor:
-      return self.ring.field(name)[slot, blocks].reshape(-1).to(self.device)
+      return self.fields[name][slot, blocks].reshape(-1).to(self.device)
 
-    obs = {o.name: self.ring.field(f"obs/{o.name}")[slot, blocks].to(self.device) for o in self.spec.obs}
-    terms = self.ring.field("reward_terms")[slot, blocks]  # [sims, terms, envs]
+    obs = {o.name: self.fields[f"obs/{o.name}"][slot, blocks].to(self.device) for o in self.spec.obs}
+    terms = self.fields["reward_terms"][slot, blocks]  # [sims, terms, envs]
     return StepBatch(obs=obs, **{name: flat(name) for name in _SMALL_FIELDS},
                      reward_terms={t: terms[:, i].reshape(-1).to(self.device)
                                    for i, t in enumerate(self.spec.reward_terms)})
@@ -125,7 +125,7 @@ class RemoteEnvs(EnvGroup):
     """Observations after reset, [blocks, block_envs, ...] (views of slot 0: only before the first step)."""
     if any(self.steps):
       raise RuntimeError("RemoteEnvs.reset: the sims reset once, at start-up; their envs auto-reset after that")
-    return {o.name: self.ring.field(f"obs/{o.name}")[0].to(self.device) for o in self.spec.obs}
+    return {o.name: self.fields[f"obs/{o.name}"][0].to(self.device) for o in self.spec.obs}
 
   def send(self, actions: torch.Tensor, phase: int = 0) -> None:
     """Send phase `phase`'s actions ([sims * block_envs, A], sim-major) and post the receive of its step."""
@@ -149,10 +149,8 @@ class RemoteEnvs(EnvGroup):
     try:
       self._wait(self._recvs[phase], "step message")
       self._check_errors(phase, slot)
-      self._wait(self._sends[phase], "acceptance of its actions")
     finally:
-      self._drain(self._recvs[phase])
-      self._drain(self._sends[phase])
+      self._wait(self._sends[phase], "acceptance of its actions")
     return self._batch(phase, slot)
 
   def step(self, actions: torch.Tensor) -> StepBatch:
