@@ -77,6 +77,9 @@ class EnvSpec:
   """Longest episode, in policy steps."""
   reward_terms: tuple[str, ...] = ()
   """Names of the reward terms reported per step."""
+  num_objects: int = 0
+  """Size of the object set the envs draw from (0: the task has no objects); `StepBatch.object_index`
+  lies in [0, num_objects)."""
 
   def group(self, name: str) -> ObsSpec:
     for spec in self.obs:
@@ -95,7 +98,8 @@ class EnvSpec:
   def from_dict(cls, d: dict) -> EnvSpec:
     obs = tuple(ObsSpec(o["name"], tuple(o["shape"]), o["dtype"]) for o in d["obs"])
     return cls(obs=obs, action_dim=d["action_dim"], num_envs=d["num_envs"],
-               episode_length=d["episode_length"], reward_terms=tuple(d["reward_terms"]))
+               episode_length=d["episode_length"], reward_terms=tuple(d["reward_terms"]),
+               num_objects=d.get("num_objects", 0))
 
 
 @dataclass
@@ -118,6 +122,14 @@ class StepBatch:
   """[N] bool: whether the episode that ended this step succeeded."""
   reward_terms: dict[str, torch.Tensor] = field(default_factory=dict)
   """Term name -> [N] float32, this step's weighted reward terms."""
+  success: torch.Tensor | None = None
+  """[N] bool: the instantaneous success flag (the object at the goal now, judged before an auto-reset);
+  None for tasks without a notion of success."""
+  episode_time_to_success: torch.Tensor | None = None
+  """[N] float32: seconds from the start of the episode that ended this step to its first success (-1 where
+  it never succeeded); None when the task does not report it."""
+  object_index: torch.Tensor | None = None
+  """[N] int64: which object of the set (`EnvSpec.num_objects`) each env holds; None without objects."""
 
   @property
   def done(self) -> torch.Tensor:

@@ -26,6 +26,8 @@ ERROR_BYTES = 2048
 """Room for a simulator's error message."""
 STATUS_OK, STATUS_ERROR = 0, 1
 COMMAND_STEP, COMMAND_STOP = 0, 1
+OPTIONAL_FIELDS = {"success": False, "episode_time_to_success": -1.0, "object_index": 0}
+"""StepBatch fields a task may leave None, and what the message holds then."""
 
 
 @dataclass(frozen=True)
@@ -69,7 +71,9 @@ def step_layout(spec: EnvSpec) -> Layout:
   fields += [(f"obs/{o.name}", (n, *o.shape), DTYPES[o.dtype]) for o in spec.obs]
   fields += [("reward", (n,), torch.float32), ("terminated", (n,), torch.bool), ("truncated", (n,), torch.bool),
              ("episode_return", (n,), torch.float32), ("episode_length", (n,), torch.int64),
-             ("episode_success", (n,), torch.bool), ("reward_terms", (len(spec.reward_terms), n), torch.float32)]
+             ("episode_success", (n,), torch.bool), ("reward_terms", (len(spec.reward_terms), n), torch.float32),
+             ("success", (n,), torch.bool), ("episode_time_to_success", (n,), torch.float32),
+             ("object_index", (n,), torch.int64)]
   return Layout(fields)
 
 
@@ -85,6 +89,12 @@ def pack_step(views: dict[str, torch.Tensor], spec: EnvSpec, batch: StepBatch, s
     bits(views[f"obs/{o.name}"]).copy_(bits(batch.obs[o.name]))
   for name in ("reward", "terminated", "truncated", "episode_return", "episode_length", "episode_success"):
     views[name].copy_(getattr(batch, name))
+  for name, absent in OPTIONAL_FIELDS.items():
+    value = getattr(batch, name)
+    if value is None:
+      views[name].fill_(absent)
+    else:
+      views[name].copy_(value)
   for i, term in enumerate(spec.reward_terms):
     views["reward_terms"][i].copy_(batch.reward_terms[term])
 
@@ -117,7 +127,9 @@ def unpack_step(views: dict[str, torch.Tensor], spec: EnvSpec) -> StepBatch:
                    terminated=views["terminated"], truncated=views["truncated"],
                    episode_return=views["episode_return"], episode_length=views["episode_length"],
                    episode_success=views["episode_success"],
-                   reward_terms={t: views["reward_terms"][i] for i, t in enumerate(spec.reward_terms)})
+                   reward_terms={t: views["reward_terms"][i] for i, t in enumerate(spec.reward_terms)},
+                   success=views["success"], episode_time_to_success=views["episode_time_to_success"],
+                   object_index=views["object_index"] if spec.num_objects > 0 else None)
 
 
 class Ring:
