@@ -54,10 +54,10 @@ class ModelCfg:
   """Initial log standard deviation of the Gaussian."""
   normalize_obs: bool = True
   """Normalize vector observation groups by running mean / std (images never are)."""
-  obs_clip: float = 5.0
-  """Normalized observations are clipped to +- this many standard deviations."""
-  obs_eps: float = 1e-5
-  """Added to the running variance before the square root."""
+  obs_clip: float = 0.0
+  """Normalized observations are clipped to +- this many standard deviations (0: never, as rsl_rl)."""
+  obs_eps: float = 1e-2
+  """Added to the running std (rsl_rl's floor for near-constant inputs)."""
   depth_near_mm: float = 500.0
   """Depth mapped to 0 [mm]."""
   depth_far_mm: float = 1300.0
@@ -65,9 +65,12 @@ class ModelCfg:
   bf16_encoder: bool = False
   """Run the image encoder under bf16 autocast."""
   recompute_encoder: bool = True
-  """Recompute the image encoder's activations in the backward pass instead of keeping them: they dominate a
-  vision mini-batch's memory (about 25 MiB per env at 160x120 over a 16-step horizon) and cost one extra
-  encoder forward."""
+  """Recompute the image encoder's activations in the backward pass instead of keeping them: kept, they
+  dominate a vision mini-batch's peak (about 30 MiB per env at 160x120 over a 16-step horizon); recomputing
+  costs one extra encoder forward."""
+  encoder_chunk: int = 256
+  """Frames the encoder recomputes at once in backward (0: all of a mini-batch's frames together); only one
+  chunk's activations are alive at a time, so they cost a fixed amount instead of growing with the envs."""
 
 
 def mlp(sizes: list[int], activation=nn.ELU, last_activation: bool = True) -> nn.Sequential:
@@ -88,6 +91,8 @@ class ImageEncoder(nn.Module):
     shape = spec.shape
     channels = shape[0] * shape[1] if len(shape) == 4 else shape[0]
     height, width = shape[-2:]
+    if cfg.encoder_chunk < 0:
+      raise ValueError(f"--learner.model.encoder-chunk {cfg.encoder_chunk}: must be >= 0 (0: no chunks)")
     self.dtype, self.cfg, self.shape = spec.dtype, cfg, tuple(shape)
     layers: list[nn.Module] = []
     for out in cfg.conv_channels:
@@ -116,9 +121,15 @@ class ImageEncoder(nn.Module):
     return out.float()
 
   def forward(self, x: torch.Tensor) -> torch.Tensor:
-    if self.cfg.recompute_encoder and torch.is_grad_enabled():
-      return torch.utils.checkpoint.checkpoint(self._encode, x, use_reentrant=False)
-    return self._encode(x)
+    if not (self.cfg.recompute_encoder and torch.is_grad_enabled()):
+      return self._encode(x)
+    frames = x.reshape(-1, *self.shape)  # [N, ...] env dtype
+    # One checkpoint per chunk: backward reaches the chunks one after another (autograd runs the most recent
+    # first), so it rebuilds one chunk's activations at a time rather than all N frames' at once. The
+    # encoder draws no random numbers, so there is no RNG state to stash per chunk.
+    chunks = frames.split(self.cfg.encoder_chunk or max(len(frames), 1))
+    return torch.cat([torch.utils.checkpoint.checkpoint(self._encode, c, use_reentrant=False,
+                                                        preserve_rng_state=False) for c in chunks])
 
 
 class RecurrentCore(nn.Module):

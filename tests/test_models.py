@@ -1,0 +1,78 @@
+"""Models: the encoder's chunked recompute gives the same gradients and rebuilds one chunk at a time."""
+
+from __future__ import annotations
+
+import weakref
+
+import pytest
+import torch
+
+from disagg.envs.spec import EnvSpec, ObsSpec
+from disagg.rl import ModelCfg, Policy
+from disagg.rl.ppo import PPO, PPOCfg
+
+LENGTH, WIDTH = 4, 3  # sequences [L, B]: 12 frames per mini-batch
+SPEC = EnvSpec(obs=(ObsSpec("proprio", (5,), "float32"), ObsSpec("privileged", (4,), "float32"),
+                    ObsSpec("depth", (1, 12, 16), "uint16")), action_dim=3, num_envs=WIDTH, episode_length=50)
+
+
+def small_model(**kw) -> ModelCfg:
+  cfg = dict(conv_channels=(4, 8), embedding_dim=8, actor_rnn_hidden=16, actor_rnn_layers=2, actor_mlp=(16,),
+             critic_rnn_hidden=16, critic_mlp=(16,))
+  return ModelCfg(**(cfg | kw))
+
+
+def minibatch() -> dict:
+  g = torch.Generator().manual_seed(0)
+  obs = {"proprio": torch.randn(LENGTH, WIDTH, 5, generator=g), "privileged": torch.randn(LENGTH, WIDTH, 4, generator=g),
+         "depth": torch.randint(400, 1400, (LENGTH, WIDTH, 1, 12, 16), generator=g).to(torch.uint16)}
+  starts = torch.rand(LENGTH, WIDTH, generator=g) < 0.3  # [L, B] bool: episodes start inside the sequences
+  states = {"actor": (torch.randn(2, WIDTH, 16, generator=g), torch.randn(2, WIDTH, 16, generator=g)),
+            "critic": (torch.randn(1, WIDTH, 16, generator=g), torch.randn(1, WIDTH, 16, generator=g))}
+  return {"obs": obs, "starts": starts, "states": states, "actions": torch.randn(LENGTH, WIDTH, 3, generator=g)}
+
+
+def gradients(cfg: ModelCfg, batch: dict, hook=None) -> dict[str, torch.Tensor]:
+  torch.manual_seed(0)  # the same initial weights for every configuration
+  policy = Policy(SPEC, cfg, ("proprio", "depth"), ("proprio", "privileged"))
+  ppo = PPO(policy, PPOCfg(), "cpu")
+  mean, value = ppo.evaluate(batch)
+  loss = ppo.distribution(mean).log_prob(batch["actions"]).sum(-1).mean() + value.square().mean()
+  if hook is not None:
+    hook(policy)
+  loss.backward()
+  return {name: p.grad for name, p in policy.named_parameters() if p.grad is not None}
+
+
+def test_chunked_recompute_gradients_equal_kept_activations():
+  batch = minibatch()
+  kept = gradients(small_model(recompute_encoder=False), batch)
+  assert any(name.startswith("encoders.") for name in kept)
+  for chunk in (0, 5, 1):  # whole, uneven chunks (5 + 5 + 2), a frame at a time
+    grads = gradients(small_model(encoder_chunk=chunk), batch)
+    assert grads.keys() == kept.keys()
+    for name, grad in grads.items():
+      torch.testing.assert_close(grad, kept[name], rtol=1e-4, atol=1e-6, msg=f"encoder_chunk={chunk}: {name}")
+
+
+def test_backward_rebuilds_one_chunk_at_a_time():
+  rebuilt: list[int] = []  # frames of each chunk the backward pass recomputes
+  alive: list[weakref.ref] = []  # activations of the chunks rebuilt so far
+
+  def watch(policy: Policy) -> None:
+    convs = policy.encoders["depth"].convs
+
+    def first(module, inputs, output):
+      assert all(ref() is None for ref in alive), "a previous chunk's activations are still alive"
+      rebuilt.append(len(inputs[0]))
+
+    convs[0].register_forward_hook(first)
+    convs[2].register_forward_hook(lambda module, inputs, output: alive.append(weakref.ref(output)))
+
+  gradients(small_model(encoder_chunk=5), minibatch(), hook=watch)
+  assert rebuilt == [2, 5, 5]  # the last chunk first, then the others, each on its own
+
+
+def test_negative_chunk_is_refused():
+  with pytest.raises(ValueError, match="--learner.model.encoder-chunk -1"):
+    Policy(SPEC, small_model(encoder_chunk=-1), ("proprio", "depth"), ("proprio",))
