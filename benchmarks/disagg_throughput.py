@@ -19,12 +19,11 @@ from pathlib import Path
 
 
 def steps_per_s(log_dir: Path) -> tuple[float, float]:
-  from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+  from disagg.eval.logs import read_scalars
 
-  events = EventAccumulator(str(log_dir))
-  events.Reload()
-  later = [e.value for e in events.Scalars("perf/env_steps_per_s")][1:]
-  collect = [e.value for e in events.Scalars("perf/collect_s")][1:]
+  perf = read_scalars(log_dir, "perf/")
+  later = [v for _, v in perf["perf/env_steps_per_s"]][1:]
+  collect = [v for _, v in perf["perf/collect_s"]][1:]
   return sum(later) / len(later), sum(collect) / len(collect)
 
 

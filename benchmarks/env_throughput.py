@@ -40,7 +40,23 @@ def _memory_bytes(device: str) -> int:
   return psutil.Process().memory_info().rss
 
 
+def _timed(fn, steps: int, device: str) -> float:
+  """Seconds for `steps` calls of fn, synchronized on a GPU."""
+  import torch
+
+  if device.startswith("cuda"):
+    torch.cuda.synchronize()
+  start = time.perf_counter()
+  for _ in range(steps):
+    fn()
+  if device.startswith("cuda"):
+    torch.cuda.synchronize()
+  return time.perf_counter() - start
+
+
 def worker(variant: str, num_envs: int, steps: int, warmup: int, device: str) -> dict:
+  """One point: env-steps/s of full steps (physics, rewards, resets, rendering) and, for camera tasks, of
+  rendering alone (`sim.sense()`: BVH refit and ray casting of the same scene), and the memory it took."""
   import torch
 
   from disagg.tasks import make_env, task_cfg
@@ -56,16 +72,13 @@ def worker(variant: str, num_envs: int, steps: int, warmup: int, device: str) ->
   action = torch.zeros(num_envs, env.action_manager.total_action_dim, device=env.device)
   for _ in range(warmup):
     env.step(action)
-  if device.startswith("cuda"):
-    torch.cuda.synchronize()
-  start = time.perf_counter()
-  for _ in range(steps):
-    env.step(action)
-  if device.startswith("cuda"):
-    torch.cuda.synchronize()
-  elapsed = time.perf_counter() - start
-  return {"variant": variant, "num_envs": num_envs, "env_steps_per_s": steps * num_envs / elapsed,
-          "memory_bytes": _memory_bytes(device) - before}
+    env.sim.sense()
+  elapsed = _timed(lambda: env.step(action), steps, device)
+  result = {"variant": variant, "num_envs": num_envs, "env_steps_per_s": steps * num_envs / elapsed,
+            "memory_bytes": _memory_bytes(device) - before}
+  if cfg.kind != "state":
+    result["render_steps_per_s"] = steps * num_envs / _timed(env.sim.sense, steps, device)
+  return result
 
 
 def _fit(points: list[tuple[int, int]]) -> tuple[float, float]:
