@@ -118,7 +118,10 @@ class Learner:
     self.generator = torch.Generator(device=self.device).manual_seed(seed)
     self.shuffle_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
     self.iteration = 0
-    self.obs = self._split_phases(envs.reset())  # per phase: {group: [its blocks, block_envs, ...]}
+    reset_obs = envs.reset()
+    # Warm start: the first rollout acts on observations normalized by the reset states' statistics.
+    self.policy.update_normalizers(reset_obs, collective.sum if collective is not None else None)
+    self.obs = self._split_phases(reset_obs)  # per phase: {group: [its blocks, block_envs, ...]}
     self.state = self.policy.initial_state(spec.num_envs, self.device)
     self.starts = torch.ones(spec.num_envs, dtype=torch.bool, device=self.device)
 
@@ -159,7 +162,7 @@ class Learner:
       waited += time.perf_counter() - start
       value = storage.phase(storage.values[t], p).reshape(-1)
       reward = batch.reward.to(self.device) * cfg.reward_scale
-      reward = reward + cfg.gamma * value * batch.truncated.to(self.device).float()
+      reward = reward + cfg.gamma * value * (batch.truncated & ~batch.terminated).to(self.device).float()
       done = batch.done.to(self.device)
       storage.add_outcome(t, reward, done, p)
       # observation, state and starts move on together, so a checkpoint taken at any point is consistent
@@ -211,8 +214,9 @@ class Learner:
     stats = self.rollout()
     collect = time.perf_counter() - start
     self.ppo.linear_lr(self.iteration, total_iterations)
-    stats |= self.ppo.update(self.storage, self.shuffle_generator)
+    # As rsl_rl, the update already normalizes with statistics that include this rollout.
     self.policy.update_normalizers(self.storage.obs, self.collective.sum if self.collective is not None else None)
+    stats |= self.ppo.update(self.storage, self.shuffle_generator)
     self.iteration += 1
     elapsed = time.perf_counter() - start
     steps = self.cfg.ppo.horizon * self.envs.spec.num_envs

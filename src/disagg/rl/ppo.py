@@ -19,6 +19,9 @@ from disagg.rl.models import Policy
 from disagg.rl.normalizers import RunningNorm
 from disagg.rl.storage import RolloutStorage
 
+STAT_KEYS = ("loss/policy", "loss/value", "loss/bounds", "entropy", "kl", "clip_fraction")
+"""What `PPO.update` reports, each its mean over the mini-batches."""
+
 
 @dataclass
 class PPOCfg:
@@ -58,6 +61,8 @@ class PPOCfg:
   """Adaptive schedule ceiling."""
   max_grad_norm: float = 1.0
   """Gradient-norm clip."""
+  clip_grad_per_network: bool = True
+  """Clip the actor's and the critic's gradient norms separately (as rsl_rl), not their joint norm."""
   reward_scale: float = 1.0
   """Rewards are multiplied by this before anything else."""
   normalize_value: bool = True
@@ -72,18 +77,24 @@ class PPO:
   def __init__(self, policy: Policy, cfg: PPOCfg, device, collective=None) -> None:
     """`collective`: data-parallel learners' all-reduce helpers (None for a single learner)."""
     self.policy, self.cfg, self.collective = policy, cfg, collective
-    self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
+    device = torch.device(device)
+    # The learning rate lives on the device so the adaptive schedule never waits for the host; CUDA's Adam
+    # takes a tensor rate only when capturable.
+    self.lr = torch.tensor(cfg.learning_rate, device=device)  # [] float32
+    self.capturable = device.type == "cuda"
+    self.optimizer = torch.optim.Adam(policy.parameters(), lr=self.lr, capturable=self.capturable)
     self.value_norm = RunningNorm(()).to(device) if cfg.normalize_value else None
-    self.learning_rate = cfg.learning_rate
+    # (actor, critic) parameters, whose gradient norms `clip_grad_per_network` clips separately
+    critic = {id(p) for m in (policy.critic_core, policy.critic_mlp, policy.value) for p in m.parameters()}
+    self.param_groups = ([p for p in policy.parameters() if id(p) not in critic],
+                         [p for p in policy.parameters() if id(p) in critic])
 
   # Values: the critic learns normalized values; storage and GAE use denormalized ones.
   def denormalize(self, value: torch.Tensor) -> torch.Tensor:
     return self.value_norm.denormalize(value) if self.value_norm is not None else value
 
   def normalize(self, value: torch.Tensor) -> torch.Tensor:
-    if self.value_norm is None:
-      return value
-    return (value - self.value_norm.mean) / torch.sqrt(self.value_norm.var + self.value_norm.eps)
+    return self.value_norm(value) if self.value_norm is not None else value
 
   def distribution(self, mean: torch.Tensor) -> torch.distributions.Normal:
     return torch.distributions.Normal(mean, self.policy.log_std.exp().expand_as(mean))
@@ -103,19 +114,22 @@ class PPO:
       values.append(value)
     return torch.stack(means), torch.stack(values)
 
-  def _adapt_lr(self, kl: float) -> None:
-    if self.cfg.lr_schedule != "adaptive":
+  @torch.no_grad()
+  def _adapt_lr(self, kl: torch.Tensor) -> None:
+    """Divide the rate by 1.5 above twice the target KL, multiply it by 1.5 below half of it (on the device)."""
+    cfg = self.cfg
+    if cfg.lr_schedule != "adaptive":
       return
-    if kl > 2.0 * self.cfg.kl_target:
-      self.learning_rate = max(self.learning_rate / 1.5, self.cfg.lr_min)
-    elif kl < 0.5 * self.cfg.kl_target:
-      self.learning_rate = min(self.learning_rate * 1.5, self.cfg.lr_max)
-    self.set_lr(self.learning_rate)
+    factor = torch.where(kl > 2.0 * cfg.kl_target, 1.0 / 1.5,
+                         torch.where((kl < 0.5 * cfg.kl_target) & (kl > 0.0), 1.5, 1.0))
+    self.lr.copy_((self.lr * factor).clamp(cfg.lr_min, cfg.lr_max))
+
+  @property
+  def learning_rate(self) -> float:
+    return float(self.lr)
 
   def set_lr(self, lr: float) -> None:
-    self.learning_rate = lr
-    for group in self.optimizer.param_groups:
-      group["lr"] = lr
+    self.lr.fill_(lr)
 
   def update(self, storage: RolloutStorage, generator: torch.Generator) -> dict[str, float]:
     cfg = self.cfg
@@ -124,14 +138,15 @@ class PPO:
       self.value_norm.update(storage.returns, reduce)
     if cfg.normalize_advantage:
       adv = storage.advantages
-      n, s1, s2 = torch.tensor(float(adv.numel())), adv.sum(), adv.square().sum()
+      n = torch.tensor(float(adv.numel()), device=adv.device)
+      s1, s2 = adv.sum(), adv.square().sum()
       if reduce is not None:
         n, s1, s2 = reduce(n), reduce(s1), reduce(s2)
       mean = s1 / n
       std = torch.sqrt((s2 - n * mean.square()).clamp(min=0.0) / (n - 1).clamp(min=1.0))
       storage.advantages.copy_((adv - mean) / (std + 1e-8))
-    sums = {"loss/policy": 0.0, "loss/value": 0.0, "loss/bounds": 0.0, "entropy": 0.0, "kl": 0.0,
-            "clip_fraction": 0.0}
+    # Summed on the device and read once at the end: a float() per mini-batch would wait for the GPU.
+    sums = torch.zeros(len(STAT_KEYS), device=self.lr.device)  # [stats] float32
     count = 0
     recurrent = self.policy.recurrent
     for _ in range(cfg.epochs):
@@ -155,31 +170,35 @@ class PPO:
         entropy = dist.entropy().sum(-1).mean()
         loss = (policy_loss + 0.5 * cfg.value_coef * value_loss - cfg.entropy_coef * entropy
                 + cfg.bounds_coef * bounds_loss)
-        kl = self._kl(batch["mean"], self._rollout_log_std, mean.detach(), self.policy.log_std.detach())
+        kl = self.kl(batch["mean"], self._rollout_log_std, mean.detach(), self.policy.log_std.detach())
+        if self.collective is not None:
+          kl = self.collective.sum(kl) / self.collective.size
+        # As rsl_rl: this mini-batch's KL sets the rate of its own step.
+        self._adapt_lr(kl)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.collective is not None:
           self.collective.average_gradients(self.policy.parameters())
-          kl = self.collective.mean_scalar(kl)
-        nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+        for params in (self.param_groups if cfg.clip_grad_per_network else (list(self.policy.parameters()),)):
+          nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
         self.optimizer.step()
-        self._adapt_lr(kl)
-        for key, v in (("loss/policy", policy_loss), ("loss/value", value_loss), ("loss/bounds", bounds_loss),
-                       ("entropy", entropy), ("kl", kl), ("clip_fraction", ((ratio - 1).abs() > cfg.clip).float().mean())):
-          sums[key] += float(v.detach()) if isinstance(v, torch.Tensor) else v
+        clip_fraction = ((ratio - 1).abs() > cfg.clip).float().mean()
+        sums += torch.stack([policy_loss.detach(), value_loss.detach(), bounds_loss.detach(), entropy.detach(), kl,
+                             clip_fraction])
         count += 1
-    return {k: v / count for k, v in sums.items()} | {"learning_rate": self.learning_rate}
+    means = (sums / count).tolist()
+    return dict(zip(STAT_KEYS, means)) | {"learning_rate": self.learning_rate}
 
   def begin_rollout(self) -> None:
     """Remember the log-std the rollout samples with (for the KL against it)."""
     self._rollout_log_std = self.policy.log_std.detach().clone()
 
   @staticmethod
-  def _kl(old_mean, old_log_std, new_mean, new_log_std) -> float:
-    """Mean KL(old || new) between diagonal Gaussians."""
+  def kl(old_mean, old_log_std, new_mean, new_log_std) -> torch.Tensor:
+    """Mean KL(old || new) between diagonal Gaussians, [] on the means' device."""
     old_var, new_var = (2 * old_log_std).exp(), (2 * new_log_std).exp()
     kl = (new_log_std - old_log_std + (old_var + (old_mean - new_mean).square()) / (2.0 * new_var) - 0.5).sum(-1)
-    return float(kl.mean())
+    return kl.mean()
 
   def linear_lr(self, iteration: int, total: int) -> None:
     if self.cfg.lr_schedule == "linear":
@@ -193,6 +212,8 @@ class PPO:
 
   def load_state_dict(self, state: dict) -> None:
     self.optimizer.load_state_dict(state["optimizer"])
+    for group in self.optimizer.param_groups:  # loading replaced the rate with a copy (or a float)
+      group["lr"], group["capturable"] = self.lr, self.capturable
     self.set_lr(state["learning_rate"])
     if self.value_norm is not None:
       self.value_norm.load_state_dict(state["value_norm"])
