@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from disagg.envs.spec import EnvGroup, EnvSpec, ObsSpec, StepBatch
 from disagg.rl import Learner, LearnerCfg, PPOCfg
 from disagg.rl.learner import atomic_save
 from disagg.tasks.toy import MemoryEnvs, PixelReachEnvs
@@ -56,3 +57,152 @@ def test_checkpoint_from_another_env_is_refused(tmp_path):
   Learner(MemoryEnvs(16), _cfg(), "cpu").save(tmp_path / "m.pt")
   with pytest.raises(ValueError, match="env spec differs"):
     Learner(MemoryEnvs(8), _cfg(), "cpu").load(tmp_path / "m.pt")
+
+
+def test_checkpoint_rng_states_are_restored_as_cpu_tensors_for_a_learner_on_another_device(tmp_path):
+  """set_rng_state and Generator.set_state take CPU byte tensors only, so a checkpoint read for a learner
+  on a GPU must keep its RNG states on the CPU ('meta' stands in for the GPU on a CPU-only machine)."""
+  saved = Learner(MemoryEnvs(16), _cfg(), "cpu", seed=7)
+  saved.iterate(2)
+  saved.save(tmp_path / "ckpt.pt")
+  torch_rng, noise_rng = torch.get_rng_state(), saved.generator.get_state()
+  resumed = Learner(MemoryEnvs(16), _cfg(), "cpu", seed=1)
+  resumed.device = torch.device("meta")
+  torch.manual_seed(123)
+  resumed.load(tmp_path / "ckpt.pt")
+  assert torch.equal(torch.get_rng_state(), torch_rng)
+  assert torch.equal(resumed.generator.get_state(), noise_rng)
+  assert resumed.starts.device.type == "meta"  # the rollout carry goes to the learner's device
+
+
+class ScriptedEnvs(EnvGroup):
+  """Episodes of varied lengths with every StepBatch field (success, time to success, objects, terms),
+  stepped without a single host read; records every batch it returns."""
+
+  def __init__(self, num_envs: int = 12, num_objects: int = 5) -> None:
+    self.spec = EnvSpec(obs=(ObsSpec("proprio", (3,), "float32"),), action_dim=2, num_envs=num_envs,
+                        episode_length=7, reward_terms=("reach", "lift"), num_objects=num_objects)
+    self.generator = torch.Generator().manual_seed(0)
+    self.t = torch.zeros(num_envs, dtype=torch.long)
+    self.ret = torch.zeros(num_envs)
+    self.limit = 3 + torch.arange(num_envs) % 5
+    self.objects = torch.arange(num_envs) % num_objects
+    self.batches: list[StepBatch] = []
+
+  def _rand(self) -> torch.Tensor:
+    return torch.rand(self.spec.num_envs, generator=self.generator)
+
+  def reset(self):
+    return {"proprio": torch.randn(self.spec.num_envs, 3, generator=self.generator)}
+
+  def step(self, actions):
+    reach, lift = self._rand(), -self._rand() * actions[:, 0].abs()
+    self.t, self.ret = self.t + 1, self.ret + reach + lift
+    terminated = self._rand() < 0.1
+    truncated = (self.t >= self.limit) & ~terminated
+    done = terminated | truncated
+    held = done & (self._rand() < 0.5)
+    # only even objects report a time, so timed and held successes differ
+    time_to_success = torch.where(held & (self.objects % 2 == 0), self.t.float() * 0.1, -1.0)
+    batch = StepBatch(obs=self.reset(), reward=reach + lift, terminated=terminated, truncated=truncated,
+                      episode_return=self.ret.clone(), episode_length=self.t.clone(), episode_success=held,
+                      reward_terms={"reach": reach, "lift": lift}, success=self._rand() < 0.3,
+                      episode_time_to_success=time_to_success, object_index=self.objects.clone())
+    self.t, self.ret = torch.where(done, 0, self.t), torch.where(done, 0.0, self.ret)
+    self.batches.append(batch)
+    return batch
+
+
+def _recorded(envs):
+  """`envs` keeping every batch its step returns."""
+  envs.batches, step = [], envs.step
+
+  def record(actions):
+    envs.batches.append(step(actions))
+    return envs.batches[-1]
+
+  envs.step = record
+  return envs
+
+
+def _masked_means(batches: list[StepBatch], horizon: int) -> dict[str, float]:
+  """The statistics as the rollout computed them before (boolean-mask gathers of the finished episodes)."""
+  def cat(f):
+    return torch.cat([f(b) for b in batches]).float()
+
+  done = cat(lambda b: b.done).bool()
+  out = {"episode/return": cat(lambda b: b.episode_return)[done].mean(),
+         "episode/length": cat(lambda b: b.episode_length)[done].mean(),
+         "episode/success": cat(lambda b: b.episode_success)[done].mean(), "episode/count": done.sum()}
+  n = batches[0].reward.numel()
+  out |= {f"reward_terms/{k}": sum(float(b.reward_terms[k].sum()) for b in batches) / (n * horizon)
+          for k in batches[0].reward_terms}
+  if batches[0].success is not None:
+    out["success/instant"] = cat(lambda b: b.success).mean()
+    timed = done & cat(lambda b: b.episode_success).bool() & (cat(lambda b: b.episode_time_to_success) >= 0)
+    out["episode/time_to_success"] = cat(lambda b: b.episode_time_to_success)[timed].mean()
+  return {k: float(v) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("make_envs", [lambda: _recorded(MemoryEnvs(8)), ScriptedEnvs])
+def test_device_side_statistics_equal_the_masked_means_of_the_finished_episodes(make_envs):
+  envs = make_envs()
+  horizon = 8
+  learner = Learner(envs, LearnerCfg(ppo=PPOCfg(horizon=horizon, seq_len=4), model=small_model()), "cpu")
+  both = []
+  for _ in range(2):  # the second rollout must start from zero sums
+    envs.batches.clear()
+    stats = learner.rollout()
+    both += envs.batches
+    expected = _masked_means(envs.batches, horizon)
+    assert expected["episode/count"] > 0
+    assert {k: stats[k] for k in expected} == pytest.approx(expected, rel=1e-5)
+  if isinstance(envs, ScriptedEnvs):
+    assert 0 < expected["episode/time_to_success"] and expected["success/instant"] > 0
+    ended, held = learner.object_table()  # both rollouts' episodes
+    done, success = torch.cat([b.done for b in both]), torch.cat([b.episode_success for b in both])
+    objects = torch.cat([b.object_index for b in both])
+    assert ended == torch.bincount(objects[done], minlength=5).tolist()
+    assert held == torch.bincount(objects[done & success], minlength=5).tolist()
+    assert learner.object_table() == ([0] * 5, [0] * 5)  # read once, then start over
+  else:
+    assert "success/instant" not in stats  # the task reports no success flag
+
+
+_HOST_READS = ("__bool__", "__float__", "__int__", "item", "tolist", "nonzero")
+
+
+def _count_host_reads(monkeypatch) -> list[str]:
+  """Count every tensor method that makes the host wait for the device, and boolean-mask indexing."""
+  calls: list[str] = []
+  for name in _HOST_READS:
+    def read(self, *a, _o=getattr(torch.Tensor, name), _n=name, **k):
+      calls.append(_n)
+      return _o(self, *a, **k)
+
+    monkeypatch.setattr(torch.Tensor, name, read)
+  for name in ("__getitem__", "__setitem__"):
+    original = getattr(torch.Tensor, name)
+
+    def index(self, key, *a, _o=original, _n=name):
+      keys = key if isinstance(key, tuple) else (key,)
+      if any(isinstance(x, torch.Tensor) and x.dtype == torch.bool for x in keys):
+        calls.append(f"{_n}[mask]")
+      return _o(self, key, *a)
+
+    monkeypatch.setattr(torch.Tensor, name, index)
+  return calls
+
+
+def test_rollout_host_reads_do_not_grow_with_the_horizon(monkeypatch):
+  """A per-step host read (done.any(), a mask gather, float() per term) would serialize the pipeline on
+  a GPU; on CPU we count them: a rollout of 8 steps reads the host as often as one of 4."""
+  counts = []
+  for horizon in (4, 8):
+    learner = Learner(ScriptedEnvs(), LearnerCfg(ppo=PPOCfg(horizon=horizon, seq_len=4), model=small_model()),
+                      "cpu")
+    with monkeypatch.context() as m:
+      calls = _count_host_reads(m)
+      learner.rollout()
+    counts.append(list(calls))
+  assert counts[0] == counts[1], counts

@@ -21,9 +21,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from disagg.envs.spec import EnvGroup
+from disagg.envs.spec import EnvGroup, StepBatch
 from disagg.rl.models import ModelCfg, Policy
 from disagg.rl.ppo import PPO, PPOCfg
+from disagg.rl.rollout_stats import RolloutStats
 from disagg.rl.storage import RolloutStorage
 
 CHECKPOINT_VERSION = 2
@@ -41,6 +42,12 @@ class LearnerCfg:
   """Observation groups the critic sees (default: proprio + privileged, or mjlab's 'critic')."""
   save_interval: int = 20
   """Iterations between checkpoints (one is also written at the end and on Ctrl-C)."""
+  object_table_interval: int = 10
+  """Iterations between per-object success tables in TensorBoard (0: never; tasks with objects only)."""
+
+  def __post_init__(self) -> None:
+    if self.object_table_interval < 0:
+      raise ValueError(f"--learner.object-table-interval {self.object_table_interval}: must be >= 0")
 
 
 def default_groups(names: tuple[str, ...], images: tuple[str, ...]) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -66,6 +73,19 @@ def atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
   finally:
     tmp.unlink(missing_ok=True)
+
+
+def _on(batch: StepBatch, device: torch.device) -> StepBatch:
+  """The fields the statistics read, on the learner's device (a no-op for envs already there)."""
+  def move(x: torch.Tensor | None) -> torch.Tensor | None:
+    return None if x is None else x.to(device)
+
+  return StepBatch(obs={}, reward=batch.reward, terminated=batch.terminated, truncated=batch.truncated,
+                   episode_return=move(batch.episode_return), episode_length=move(batch.episode_length),
+                   episode_success=move(batch.episode_success),
+                   reward_terms={k: v.to(device) for k, v in batch.reward_terms.items()},
+                   success=move(batch.success), episode_time_to_success=move(batch.episode_time_to_success),
+                   object_index=move(batch.object_index))
 
 
 def _rng_state(generator: torch.Generator) -> dict:
@@ -117,6 +137,7 @@ class Learner:
     # over learners (which changes the shuffles) never changes the noise.
     self.generator = torch.Generator(device=self.device).manual_seed(seed)
     self.shuffle_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
+    self.stats = RolloutStats(spec.reward_terms, spec.num_objects, self.device)
     self.iteration = 0
     reset_obs = envs.reset()
     # Warm start: the first rollout acts on observations normalized by the reset states' statistics.
@@ -138,13 +159,16 @@ class Learner:
     noise = torch.randn((self.total_envs, action_dim), generator=self.generator, device=self.device)
     return noise[self.env_offset:self.env_offset + n]
 
+  def _reduce(self):
+    return self.collective.sum if self.collective is not None else None
+
   @torch.no_grad()
   def rollout(self) -> dict[str, float]:
-    """H steps through the envs into the storage; returns episode statistics of the episodes that ended."""
+    """H steps through the envs into the storage; returns the rollout's statistics (episodes that ended,
+    reward terms, success), summed on the device and read once at the end."""
     cfg, storage, envs = self.cfg.ppo, self.storage, self.envs
     phases, n = storage.phases, envs.spec.num_envs
     self.ppo.begin_rollout()
-    returns, lengths, successes, terms = [], [], [], {}
     std = self.policy.log_std.exp()
     waited = 0.0
     pending: list[dict | None] = [None] * phases  # each phase's next LSTM state, applied with its outcome
@@ -172,12 +196,7 @@ class Learner:
       pending[p] = None
       self.obs[p] = batch.obs
       storage.put(self.starts, done, p)
-      if done.any():
-        returns.append(batch.episode_return[done].float())
-        lengths.append(batch.episode_length[done].float())
-        successes.append(batch.episode_success[done].float())
-      for name, v in batch.reward_terms.items():
-        terms[name] = terms.get(name, 0.0) + float(v.float().sum()) / (n * cfg.horizon)
+      self.stats.add(_on(batch, self.device), done)
 
     for t in range(cfg.horizon):
       noise = self._noise(envs.spec.action_dim)
@@ -187,7 +206,9 @@ class Learner:
         state, starts = carry(p)
         mean, value_norm, next_state = self.policy.act(self.obs[p], state, starts)
         actions = mean + storage.phase(noise, p).flatten(0, 1) * std
-        log_prob = self.ppo.distribution(mean).log_prob(actions).sum(-1)
+        # PPO.distribution validates its arguments, which reads the device (`if not valid.all()`)
+        gaussian = torch.distributions.Normal(mean, std.expand_as(mean), validate_args=False)
+        log_prob = gaussian.log_prob(actions).sum(-1)
         value = self.ppo.denormalize(value_norm)
         storage.add(t, self.obs[p], state, starts, actions, mean, log_prob, value, p)
         sent = actions.clamp(-cfg.clip_actions, cfg.clip_actions) if cfg.clip_actions > 0 else actions
@@ -200,13 +221,14 @@ class Learner:
       _, value_norm, _ = self.policy.act(self.obs[p], *carry(p))
       storage.put(next_value, value_norm, p)
     storage.compute_returns(self.ppo.denormalize(next_value), cfg.gamma, cfg.lam)
-    stats = {f"reward_terms/{k}": v for k, v in terms.items()}
+    stats = self.stats.read(self._reduce())
     stats["perf/receive_s"] = waited  # time in envs.receive: stepping (local) or waiting for the sims
-    if returns:
-      stats |= {"episode/return": float(torch.cat(returns).mean()),
-                "episode/length": float(torch.cat(lengths).mean()),
-                "episode/success": float(torch.cat(successes).mean()), "episode/count": float(sum(map(len, returns)))}
     return stats
+
+  def object_table(self) -> tuple[list[int], list[int]]:
+    """Per object of the task's set: episodes ended and held successes since the last table, over all
+    learners (every learner must call it at the same iteration)."""
+    return self.stats.read_objects(self._reduce())
 
   def iterate(self, total_iterations: int) -> dict[str, float]:
     """One rollout and one PPO update; returns every logged scalar."""
@@ -249,7 +271,9 @@ class Learner:
     atomic_save(self.state_dict(), path)
 
   def load(self, path: Path) -> None:
-    state = torch.load(path, map_location=self.device, weights_only=False)
+    # Read onto the CPU whatever this learner's device: the RNG states must stay CPU byte tensors
+    # (set_rng_state and Generator.set_state take no others); load_state_dict moves the rest.
+    state = torch.load(path, map_location="cpu", weights_only=False)
     if state.get("version") not in (1, CHECKPOINT_VERSION):
       raise ValueError(f"--resume {path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
     if state["spec"] != self.envs.spec.to_dict():
@@ -268,8 +292,8 @@ class Learner:
         self.obs = self._split_phases({g: x.to(self.device) for g, x in carry["obs"].items()})
       else:
         self.obs = [{g: x.to(self.device) for g, x in obs.items()} for obs in carry["obs"]]
-      self.state = carry["state"]
-      self.starts = carry["starts"]
+      self.state = {k: tuple(x.to(self.device) for x in hc) for k, hc in carry["state"].items()}
+      self.starts = carry["starts"].to(self.device)
     if state["curriculum"] and hasattr(self.envs, "load_curriculum_state"):
       self.envs.load_curriculum_state(state["curriculum"])
 

@@ -1,0 +1,95 @@
+"""Rollout statistics summed on the learner's device step by step and read on the host once per iteration.
+
+A step only adds into device tensors: no `.any()`, no boolean-mask gathers, no `float()`, each of which
+would make the host wait for the device and serialize the pipeline `--pipeline 2` overlaps. `read` sums
+every learner's totals through the collective (so the logged means are over all learners' envs) and
+brings them to the host in one copy. The per-object table accumulates over several iterations and is
+read on its own, less often.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from disagg.envs.spec import StepBatch
+
+_SCALARS = ("episodes", "return", "length", "success", "timed", "time_to_success", "instant", "instant_steps",
+            "steps")
+"""Running sums, in this order: finished episodes, their returns, lengths and held successes; successful
+episodes that report a time and those times; instantaneous success flags and the env-steps that reported
+one; env-steps (the denominator of the reward-term means)."""
+
+
+class RolloutStats:
+  """Device-side sums over one rollout (reset by `read`) and an object table (reset by `read_objects`)."""
+
+  def __init__(self, reward_terms: tuple[str, ...], num_objects: int, device) -> None:
+    self.device = torch.device(device)
+    self.terms = {name: i for i, name in enumerate(reward_terms)}  # term name -> its slot after the scalars
+    self._term_index: dict[tuple[str, ...], torch.Tensor] = {}  # a batch's term names -> their slots
+    self.sums = torch.zeros(len(_SCALARS) + len(self.terms), dtype=torch.float64, device=self.device)  # [K]
+    self.objects = torch.zeros(2, num_objects, dtype=torch.float64, device=self.device)  # [2, objects]: ended, held
+
+  def _slots(self, names: tuple[str, ...]) -> torch.Tensor:
+    """Where a batch's reward terms are summed; a term the spec did not declare gets a new slot."""
+    if names not in self._term_index:
+      for name in names:
+        if name not in self.terms:
+          self.terms[name] = len(self.terms)
+          self.sums = torch.cat([self.sums, self.sums.new_zeros(1)])
+      self._term_index[names] = torch.tensor([len(_SCALARS) + self.terms[n] for n in names], device=self.device)
+    return self._term_index[names]
+
+  def add(self, batch: StepBatch, done: torch.Tensor) -> None:
+    """One step of N envs (`done`: [N] bool on this device; the batch's tensors already here)."""
+    zero = torch.zeros((), dtype=torch.float64, device=self.device)
+
+    def ended(x: torch.Tensor, where: torch.Tensor = done) -> torch.Tensor:
+      return torch.where(where, x.to(torch.float64), zero)  # [N]: not a mask gather, whose size needs a sync
+
+    held = done & batch.episode_success
+    columns = [done.to(torch.float64), ended(batch.episode_return), ended(batch.episode_length), ended(held)]
+    if batch.episode_time_to_success is not None:
+      timed = held & (batch.episode_time_to_success >= 0)
+      columns += [timed.to(torch.float64), ended(batch.episode_time_to_success, timed)]
+    else:
+      columns += [zero.expand_as(columns[0])] * 2
+    if batch.success is not None:
+      columns += [batch.success.to(torch.float64), torch.ones_like(columns[0])]
+    else:
+      columns += [zero.expand_as(columns[0])] * 2
+    columns.append(torch.ones_like(columns[0]))
+    self.sums[:len(_SCALARS)] += torch.stack(columns).sum(1)
+    if batch.reward_terms:
+      terms = torch.stack(list(batch.reward_terms.values())).to(torch.float64).sum(1)  # [terms]
+      self.sums.index_add_(0, self._slots(tuple(batch.reward_terms)), terms)
+    if batch.object_index is not None and self.objects.shape[1] > 0:
+      index = batch.object_index.to(self.device)
+      self.objects[0].scatter_add_(0, index, columns[0])
+      self.objects[1].scatter_add_(0, index, columns[3])
+
+  def read(self, reduce=None) -> dict[str, float]:
+    """The rollout's logged means (summed over learners by `reduce` first), then start over."""
+    totals = self.sums if reduce is None else reduce(self.sums)
+    values = dict(zip(_SCALARS, totals[:len(_SCALARS)].tolist()))  # the one host read of the rollout
+    terms = totals[len(_SCALARS):].tolist()
+    self.sums.zero_()
+    out = {}
+    if values["steps"] > 0:
+      out |= {f"reward_terms/{name}": terms[i] / values["steps"] for name, i in self.terms.items()}
+    if values["instant_steps"] > 0:
+      out["success/instant"] = values["instant"] / values["instant_steps"]
+    if values["episodes"] > 0:
+      n = values["episodes"]
+      out |= {"episode/return": values["return"] / n, "episode/length": values["length"] / n,
+              "episode/success": values["success"] / n, "episode/count": n}
+    if values["timed"] > 0:
+      out["episode/time_to_success"] = values["time_to_success"] / values["timed"]
+    return out
+
+  def read_objects(self, reduce=None) -> tuple[list[int], list[int]]:
+    """Per object: episodes ended and held successes since the last call (over all learners), then start over."""
+    totals = self.objects if reduce is None else reduce(self.objects)
+    ended, held = (list(map(round, row)) for row in totals.tolist())
+    self.objects.zero_()
+    return ended, held
