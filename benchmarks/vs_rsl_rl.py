@@ -1,12 +1,13 @@
 """disagg's PPO against mjlab's own rsl_rl trainer on Mjlab-Cartpole-Swingup (state, CPU).
 
 Same env-step budget (num_envs x horizon x iterations), same networks (MLP actor and critic of mjlab's
-cartpole config, (64, 64) ELU) and the same PPO settings where both have them (mjlab's cartpole config,
-which also turns observation normalization off and leaves actions unclipped);
-3 seeds each. Each final policy is then run deterministically for one full episode on fresh envs; the
-table gives the mean episode return and the wall-clock per training iteration.
+cartpole config, (64, 64) ELU) and observation normalization on or off for all (`--normalize-obs`; mjlab's
+config has it off). Three learners: rsl_rl with mjlab's cartpole config, disagg with the same PPO settings
+where both have them (actions unclipped, as mjlab's), and disagg with its own defaults (DextrAH's rl_games
+settings: PPOCfg() but for the horizon). 3 seeds each. Each final policy is then run deterministically for
+one full episode on fresh envs; the table gives the mean episode return and the wall-clock per iteration.
 
-  python benchmarks/vs_rsl_rl.py --num-envs 256 --horizon 32 --iterations 120 --seeds 0 1 2
+  python benchmarks/vs_rsl_rl.py --num-envs 256 --horizon 32 --iterations 120 --seeds 0 1 2 --normalize-obs
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ def run_rsl_rl(args, seed: int) -> tuple[float, float]:
 
   rl_cfg = load_rl_cfg(TASK)
   rl_cfg.seed, rl_cfg.num_steps_per_env, rl_cfg.logger = seed, args.horizon, "tensorboard"
+  rl_cfg.actor.obs_normalization = rl_cfg.critic.obs_normalization = args.normalize_obs
   env = RslRlVecEnvWrapper(_env(args.num_envs, seed, args.device), clip_actions=rl_cfg.clip_actions)
   with tempfile.TemporaryDirectory() as log_dir:
     runner = MjlabOnPolicyRunner(env, asdict(rl_cfg), log_dir, args.device)
@@ -70,7 +72,8 @@ def run_rsl_rl(args, seed: int) -> tuple[float, float]:
   return ret, per_iteration
 
 
-def run_disagg(args, seed: int) -> tuple[float, float]:
+def run_disagg(args, seed: int, defaults: bool = False) -> tuple[float, float]:
+  """disagg's PPO with mjlab's cartpole settings, or (`defaults`) with its own but for the horizon."""
   from mjlab.tasks.registry import load_rl_cfg
 
   from disagg.envs.factory import make_env_group
@@ -78,13 +81,16 @@ def run_disagg(args, seed: int) -> tuple[float, float]:
 
   ref = load_rl_cfg(TASK)
   alg, hidden = ref.algorithm, tuple(ref.actor.hidden_dims)
-  ppo = PPOCfg(horizon=args.horizon, seq_len=args.horizon, epochs=alg.num_learning_epochs,
-               num_minibatches=alg.num_mini_batches, clip=alg.clip_param, gamma=alg.gamma, lam=alg.lam,
-               entropy_coef=alg.entropy_coef, value_coef=2.0 * alg.value_loss_coef, bounds_coef=0.0,
-               learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm,
-               clip_actions=ref.clip_actions or 0.0)
+  if defaults:
+    ppo = PPOCfg(horizon=args.horizon, seq_len=args.horizon)
+  else:
+    ppo = PPOCfg(horizon=args.horizon, seq_len=args.horizon, epochs=alg.num_learning_epochs,
+                 num_minibatches=alg.num_mini_batches, clip=alg.clip_param, gamma=alg.gamma, lam=alg.lam,
+                 entropy_coef=alg.entropy_coef, value_coef=2.0 * alg.value_loss_coef, bounds_coef=0.0,
+                 learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm,
+                 clip_actions=ref.clip_actions or 0.0, clip_grad_per_network=args.clip_grad_per_network)
   model = ModelCfg(actor_rnn_hidden=0, actor_mlp=hidden, critic_rnn_hidden=0, critic_mlp=tuple(ref.critic.hidden_dims),
-                   init_log_std=0.0, normalize_obs=ref.actor.obs_normalization)
+                   init_log_std=0.0, normalize_obs=args.normalize_obs)
   envs = make_env_group(TASK, args.num_envs, args.device, seed)
   learner = Learner(envs, LearnerCfg(ppo=ppo, model=model), args.device, seed=seed)
   start = time.perf_counter()
@@ -107,10 +113,17 @@ def main() -> None:
   parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
   parser.add_argument("--eval-envs", type=int, default=64)
   parser.add_argument("--device", default="cpu")
-  parser.add_argument("--learners", nargs="+", default=["disagg", "rsl_rl"], choices=["disagg", "rsl_rl"])
+  parser.add_argument("--normalize-obs", action=argparse.BooleanOptionalAction, default=False,
+                      help="running mean / std observation normalization in every learner (mjlab's config: off)")
+  parser.add_argument("--clip-grad-per-network", action=argparse.BooleanOptionalAction, default=True,
+                      help="disagg (mjlab settings): clip the actor's and critic's gradient norms separately")
+  parser.add_argument("--learners", nargs="+", default=["disagg", "defaults", "rsl_rl"],
+                      choices=["disagg", "defaults", "rsl_rl"])
   args = parser.parse_args()
-  rows = {name: run for name, run in (("disagg PPO", run_disagg), ("rsl_rl (mjlab)", run_rsl_rl))
-          if name.split()[0] in args.learners}
+  learners = {"disagg": ("disagg PPO (mjlab settings)", run_disagg),
+              "defaults": ("disagg PPO (its defaults)", lambda a, s: run_disagg(a, s, defaults=True)),
+              "rsl_rl": ("rsl_rl (mjlab)", run_rsl_rl)}
+  rows = dict(learners[k] for k in args.learners)
   results = {}
   for name, run in rows.items():
     results[name] = []
@@ -120,7 +133,8 @@ def main() -> None:
       print(f"  {name} seed {seed}: return {ret:.2f}, {per_it:.3f} s/iteration", flush=True)
   budget = args.num_envs * args.horizon * args.iterations
   print(f"\n{TASK} on {args.device} ({platform.machine()}, {os.cpu_count()} cores): {args.num_envs} envs x "
-        f"{args.horizon} steps x {args.iterations} iterations = {budget:,} env steps, seeds {args.seeds}")
+        f"{args.horizon} steps x {args.iterations} iterations = {budget:,} env steps, seeds {args.seeds}, "
+        f"observation normalization {'on' if args.normalize_obs else 'off'}")
   print("| learner | final return (mean +- std over seeds) | per seed | s / iteration |")
   print("|---|---|---|---|")
   for name, values in results.items():

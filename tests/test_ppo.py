@@ -5,7 +5,9 @@ import time
 import pytest
 import torch
 
+from disagg.envs.spec import EnvGroup, EnvSpec, ObsSpec, StepBatch
 from disagg.rl import Learner, LearnerCfg, ModelCfg, PPOCfg
+from disagg.rl.ppo import PPO
 from disagg.tasks.toy import MemoryEnvs, PixelReachEnvs
 
 
@@ -71,3 +73,96 @@ def test_bad_minibatch_counts_are_refused(bad):
   learner = Learner(MemoryEnvs(8), LearnerCfg(ppo=PPOCfg(horizon=6, seq_len=6, **bad), model=small_model()), "cpu")
   with pytest.raises(ValueError, match="--ppo.num-minibatches"):
     learner.iterate(1)
+
+
+class ScriptedEnvs(EnvGroup):
+  """3 envs, reward 1 every step; at step 2 env 0 times out, env 1 times out in a terminal state, env 2
+  terminates. Observations count the steps (env i sees i + 10 t)."""
+
+  def __init__(self):
+    self.spec = EnvSpec(obs=(ObsSpec("proprio", (1,), "float32"),), action_dim=1, num_envs=3, episode_length=8)
+    self.t = 0
+
+  def _obs(self):
+    return {"proprio": (torch.arange(3.0) + 10 * self.t)[:, None]}
+
+  def reset(self):
+    self.t = 0
+    return self._obs()
+
+  def step(self, actions):
+    self.t += 1
+    at_two = self.t == 3  # the outcome of step 2
+    terminated = torch.tensor([False, at_two, at_two])
+    truncated = torch.tensor([at_two, at_two, False])
+    zeros = torch.zeros(3)
+    return StepBatch(obs=self._obs(), reward=torch.ones(3), terminated=terminated, truncated=truncated,
+                     episode_return=zeros, episode_length=zeros.long(), episode_success=terminated & False)
+
+
+def _scripted_learner(**ppo):
+  cfg = LearnerCfg(ppo=PPOCfg(horizon=4, seq_len=4, num_minibatches=1, gamma=0.5, **ppo),
+                   model=small_model(actor_rnn_hidden=0, critic_rnn_hidden=0))
+  return Learner(ScriptedEnvs(), cfg, "cpu", seed=0)
+
+
+def test_time_outs_bootstrap_unless_also_terminated():
+  learner = _scripted_learner()
+  learner.rollout()
+  storage = learner.storage
+  expected = torch.ones(4, 3)
+  expected[2, 0] += 0.5 * storage.values[2, 0]  # a time-out alone: the bootstrap is folded into the reward
+  torch.testing.assert_close(storage.rewards, expected)
+  assert storage.dones[2].tolist() == [True, True, True]
+
+
+def test_normalizer_warm_starts_on_reset_and_includes_the_rollout_before_the_update(monkeypatch):
+  learner = _scripted_learner()
+  norm = learner.policy.norms["proprio"]
+  assert norm.count.item() == 3 and norm.mean.item() == pytest.approx(1.0)  # the reset observations 0, 1, 2
+  seen = {}
+  update = learner.ppo.update
+
+  def spy(storage, generator):
+    seen["count"], seen["mean"] = norm.count.item(), norm.mean.item()
+    return update(storage, generator)
+
+  monkeypatch.setattr(learner.ppo, "update", spy)
+  learner.iterate(1)
+  rollout = torch.arange(3.0) + 10 * torch.arange(4.0)[:, None]  # steps 0..3 as the storage holds them
+  assert seen["count"] == 3 + 12
+  assert seen["mean"] == pytest.approx((3.0 + rollout.sum().item()) / 15)
+
+
+def test_kl_of_diagonal_gaussians():
+  gen = torch.Generator().manual_seed(0)
+  old_mean, new_mean = torch.randn(5, 3, generator=gen), torch.randn(5, 3, generator=gen)
+  old_log_std, new_log_std = torch.randn(3, generator=gen) * 0.3, torch.randn(3, generator=gen) * 0.3
+  reference = torch.distributions.kl_divergence(torch.distributions.Normal(old_mean, old_log_std.exp()),
+                                                torch.distributions.Normal(new_mean, new_log_std.exp()))
+  kl = PPO.kl(old_mean, old_log_std, new_mean, new_log_std)
+  torch.testing.assert_close(kl, reference.sum(-1).mean())
+  assert PPO.kl(old_mean, old_log_std, old_mean, old_log_std).item() == pytest.approx(0.0, abs=1e-7)
+
+
+@pytest.mark.parametrize("kl, factor", [(0.05, 1 / 1.5), (0.02, 1.0), (0.001, 1.5), (0.0, 1.0)])
+def test_adaptive_learning_rate_follows_the_kl_and_drives_adam(kl, factor):
+  ppo = _scripted_learner(learning_rate=1e-3, kl_target=0.01).ppo
+  ppo._adapt_lr(torch.tensor(kl))
+  assert ppo.learning_rate == pytest.approx(1e-3 * factor)
+  # Adam's first step moves every parameter with a gradient by the rate (times the gradient's sign)
+  bias = ppo.policy.value.bias
+  before = bias.detach().clone()
+  ppo.optimizer.zero_grad()
+  bias.sum().backward()
+  ppo.optimizer.step()
+  torch.testing.assert_close(before - bias.detach(), torch.full_like(before, 1e-3 * factor), rtol=1e-4, atol=0)
+
+
+def test_adaptive_learning_rate_stays_within_its_bounds():
+  ppo = _scripted_learner(learning_rate=1e-3, lr_min=8e-4, lr_max=1.2e-3).ppo
+  ppo._adapt_lr(torch.tensor(1.0))
+  assert ppo.learning_rate == pytest.approx(8e-4)
+  for _ in range(3):
+    ppo._adapt_lr(torch.tensor(0.0001))
+  assert ppo.learning_rate == pytest.approx(1.2e-3)

@@ -84,3 +84,30 @@ def test_obs_buffers_of_the_wrong_layout_are_refused():
     RolloutStorage(spec, ("proprio",), 4, 2, {}, "cpu", blocks=2, obs_buffers=short)
   with pytest.raises(ValueError, match="8 envs in 3 blocks"):
     RolloutStorage(spec, ("proprio",), 4, 2, {}, "cpu", blocks=3)
+
+
+def test_gae_and_returns_match_a_hand_computation():
+  """Three envs over 3 steps: no end, an end at step 1 (termination or time-out: storage cuts both; the
+  time-out's bootstrap is already in its reward), an end at the last step."""
+  spec = EnvSpec(obs=(ObsSpec("proprio", (1,), "float32"),), action_dim=1, num_envs=3, episode_length=8)
+  storage = RolloutStorage(spec, ("proprio",), 3, 3, {}, "cpu")
+  storage.rewards.copy_(torch.tensor([[1.0, 2.0, 0.5], [0.0, -1.0, 1.0], [2.0, 1.0, 3.0]]))
+  storage.values.copy_(torch.tensor([[0.5, 1.0, 2.0], [1.5, 0.5, -1.0], [1.0, 2.0, 0.5]]))
+  storage.dones[1, 1] = storage.dones[2, 2] = True
+  g, lam = 0.9, 0.5
+  storage.compute_returns(torch.tensor([4.0, 3.0, 10.0]), g, lam)
+  # env 0: no episode end, bootstrapped from the next value 4
+  a2 = 2.0 + g * 4.0 - 1.0
+  a1 = 0.0 + g * 1.0 - 1.5 + g * lam * a2
+  a0 = 1.0 + g * 1.5 - 0.5 + g * lam * a1
+  # env 1: ends at step 1, so step 1 neither bootstraps nor sees step 2
+  b2 = 1.0 + g * 3.0 - 2.0
+  b1 = -1.0 - 0.5
+  b0 = 2.0 + g * 0.5 - 1.0 + g * lam * b1
+  # env 2: ends at the last step, so its next value 10 is ignored
+  c2 = 3.0 - 0.5
+  c1 = 1.0 + g * 0.5 - (-1.0) + g * lam * c2
+  c0 = 0.5 + g * (-1.0) - 2.0 + g * lam * c1
+  expected = torch.tensor([[a0, b0, c0], [a1, b1, c1], [a2, b2, c2]])
+  torch.testing.assert_close(storage.advantages, expected)
+  torch.testing.assert_close(storage.returns, expected + storage.values)
