@@ -112,6 +112,9 @@ class ScriptedEnvs(EnvGroup):
     self.batches.append(batch)
     return batch
 
+  def close(self) -> None:
+    pass
+
 
 def _recorded(envs):
   """`envs` keeping every batch its step returns."""
@@ -206,3 +209,32 @@ def test_rollout_host_reads_do_not_grow_with_the_horizon(monkeypatch):
       learner.rollout()
     counts.append(list(calls))
   assert counts[0] == counts[1], counts
+
+
+def test_training_logs_success_every_iteration_and_the_object_table_every_interval(tmp_path):
+  from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+  from disagg.config import TrainCfg
+  from disagg.rl.train import run_train
+
+  learner_cfg = LearnerCfg(ppo=PPOCfg(horizon=8, seq_len=4, num_minibatches=2), model=small_model(),
+                           object_table_interval=2)
+  cfg = TrainCfg(task="Disagg-Toy-Memory", iterations=3, num_envs=12, device="cpu", log_dir=tmp_path,
+                 learner=learner_cfg)
+  run_train(cfg, envs=ScriptedEnvs(), device="cpu")
+  events = EventAccumulator(str(tmp_path), size_guidance={"tensors": 0})
+  events.Reload()
+  for tag in ("success/instant", "episode/success", "episode/time_to_success"):
+    assert [e.step for e in events.Scalars(tag)] == [1, 2, 3], tag
+  tables = events.Tensors("success/per_object/text_summary")
+  assert [e.step for e in tables] == [2]
+  rows = tables[0].tensor_proto.string_val[0].decode().splitlines()[2:]
+  assert len(rows) == 5  # one per object
+  ended = sum(int(row.split("|")[2]) for row in rows)
+  assert ended == sum(e.value for e in events.Scalars("episode/count")[:2])  # the table covers iterations 1-2
+  assert [e.step for e in events.Histograms("success/per_object_rate")] == [2]
+
+
+def test_negative_object_table_interval_is_refused():
+  with pytest.raises(ValueError, match="--learner.object-table-interval -1: must be >= 0"):
+    LearnerCfg(object_table_interval=-1)

@@ -93,3 +93,11 @@ class RolloutStats:
     ended, held = (list(map(round, row)) for row in totals.tolist())
     self.objects.zero_()
     return ended, held
+
+
+def object_table_markdown(ended: list[int], held: list[int]) -> str:
+  """Per object: episodes ended, held successes and their rate, as a Markdown table (TensorBoard's text)."""
+  rows = ["| object | episodes | successes | rate |", "|---:|---:|---:|---:|"]
+  for i, (n, s) in enumerate(zip(ended, held)):
+    rows.append(f"| {i} | {n} | {s} | {s / n:.2f} |" if n else f"| {i} | 0 | 0 | - |")
+  return "\n".join(rows)

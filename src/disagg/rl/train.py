@@ -15,6 +15,7 @@ from disagg.envs.spec import EnvGroupError
 from disagg.eval.play import resolve_device
 from disagg.rl.learner import Learner
 from disagg.rl.models import ModelCfg, Policy
+from disagg.rl.rollout_stats import object_table_markdown
 
 LAST = "last.pt"
 """The checkpoint always holding the newest state of a run."""
@@ -25,6 +26,19 @@ def _save(learner: Learner, log_dir: Path) -> Path:
   learner.save(path)
   learner.save(log_dir / LAST)
   return path
+
+
+def _log_object_table(learner: Learner, writer: SummaryWriter | None) -> None:
+  """The per-object success table since the last one (every learner takes part: the counts are summed
+  over them); the main learner writes it as text and the objects' success rates as a histogram."""
+  ended, held = learner.object_table()
+  if writer is None:
+    return
+  step = learner.iteration
+  writer.add_text("success/per_object", object_table_markdown(ended, held), step)
+  rates = [s / n for n, s in zip(ended, held) if n]
+  if rates:
+    writer.add_histogram("success/per_object_rate", torch.tensor(rates), step)
 
 
 class TrainingFault(RuntimeError):
@@ -52,7 +66,7 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
   device = device or resolve_device(cfg.device)
   if envs is None:
     envs = make_env_group(cfg.task, cfg.num_envs, device, cfg.seed, task_cfg=task_cfg)
-  learner = Learner(envs, cfg.learner, device, seed=cfg.seed, collective=collective, env_offset=env_offset,
+  learner = Learner(envs, cfg.resolved_learner_cfg(), device, seed=cfg.seed, collective=collective, env_offset=env_offset,
                     total_envs=total_envs)
   if cfg.resume is not None:
     learner.load(cfg.resume)
@@ -74,6 +88,9 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
       if writer is not None:
         for key, value in stats.items():
           writer.add_scalar(key, value, learner.iteration)
+      interval = cfg.learner.object_table_interval
+      if interval and learner.envs.spec.num_objects > 0 and learner.iteration % interval == 0:
+        _log_object_table(learner, writer)
       bar.update(1)
       ended = "episode/return" in stats  # no episode may have ended yet in this rollout
       bar.set_postfix({"steps/s": f"{stats['perf/env_steps_per_s']:.0f}",
