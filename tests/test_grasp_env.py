@@ -21,7 +21,8 @@ def test_observation_groups_have_declared_shapes_and_dtypes(envs, task):
   obs, *_ = _step(env)
   n = env.num_envs
   assert obs["proprio"].shape == (n, 23 + 23 + 15 + 11 + 3) and obs["proprio"].dtype == torch.float32
-  assert obs["privileged"].shape == (n, 13 + 2 + 12 + 23) and obs["privileged"].dtype == torch.float32
+  assert obs["privileged"].shape == (n, 23 + 23 + 13 + 140 + 1 + 12 + 23)
+  assert obs["privileged"].dtype == torch.float32
   if task == DEPTH:
     assert obs["depth"]["depth"].shape == (n, 1, 60, 80)
     assert obs["depth"]["depth"].dtype == torch.uint16
@@ -31,7 +32,10 @@ def test_observation_groups_have_declared_shapes_and_dtypes(envs, task):
     assert obs["stereo_rgb"]["stereo_rgb"].dtype == torch.uint8
     assert "depth" not in obs
   else:
-    assert set(obs) == {"proprio", "privileged"}
+    assert set(obs) == {"proprio", "privileged", "object"}
+    assert obs["object"].shape == (n, 7 + 140 + 1)
+  if task != STATE:
+    assert "object" not in obs, "a vision policy must find the object in its images"
 
 
 def test_depth_is_clipped_millimetres_and_misses_read_far(envs):

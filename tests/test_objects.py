@@ -74,3 +74,11 @@ def test_bad_object_counts_and_sizes_are_refused():
     ObjectsCfg(num_objects=0)
   with pytest.raises(ValueError, match="--size-range"):
     ObjectsCfg(size_range=(0.1, 0.05))
+
+
+def test_mesh_too_thin_for_the_size_range_is_named(tmp_path):
+  _write(tmp_path, "sheet.obj", trimesh.creation.box(extents=(1.0, 1.0, 0.02)))
+  with pytest.raises(ObjectSetError, match=r"sheet.obj cannot be scaled into --size-range \(0.04, 0.12\)"):
+    load_objects(ObjectsCfg(objects_dir=tmp_path))
+  with pytest.raises(ValueError, match="--min-thickness 0.05"):
+    ObjectsCfg(min_thickness=0.05)

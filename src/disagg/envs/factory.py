@@ -25,7 +25,8 @@ def make_env_group(task: str, num_envs: int, device: str, seed: int, task_cfg=No
   """An env group (`spec`, `reset()`, `step()`) for `task` with `num_envs` envs on `device`.
 
   `env_offset` is the index of its first env among all the run's envs (several simulator ranks): the
-  Memory toy uses it to stay identical under any split; the others take `seed + env_offset` as seed."""
+  Memory toy uses it to stay identical under any split, the grasp tasks to spread the object set over
+  all the run's envs; the others take `seed + env_offset` as seed (the grasp tasks too)."""
   from mjlab.tasks.registry import load_env_cfg
 
   from disagg.tasks import GRASP_TASKS, make_env
@@ -38,7 +39,8 @@ def make_env_group(task: str, num_envs: int, device: str, seed: int, task_cfg=No
   if task in TOY_TASKS:
     return TOY_TASKS[task](num_envs, device=device, seed=seed)
   if task in GRASP_TASKS:
-    return LocalEnvs(make_env(task, num_envs, device=device, cfg=task_cfg, play=play, seed=seed))
+    return LocalEnvs(make_env(task, num_envs, device=device, cfg=task_cfg, play=play, seed=seed,
+                              env_offset=env_offset))
   from mjlab.envs import ManagerBasedRlEnv
 
   if num_envs < 1:

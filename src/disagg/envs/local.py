@@ -40,6 +40,7 @@ class LocalEnvs(EnvGroup):
       num_envs=env.num_envs,
       episode_length=int(math.ceil(env.max_episode_length)),
       reward_terms=tuple(env.reward_manager.active_terms),
+      num_objects=getattr(env, "num_objects", 0),
     )
     self._return = torch.zeros(env.num_envs, device=self.device)
     self._length = torch.zeros(env.num_envs, dtype=torch.long, device=self.device)
@@ -50,9 +51,11 @@ class LocalEnvs(EnvGroup):
   def step(self, actions: torch.Tensor) -> StepBatch:
     obs, reward, terminated, truncated, extras = self.env.step(actions)
     episode = extras.get("episode")
-    if episode is not None:  # GraspEnv reports its own episode statistics
+    if episode is not None:  # GraspEnv reports its own episode statistics and success
       ret, length, success = episode["return"], episode["length"], episode["success"]
       terms = extras["reward_terms"]
+      grasp = {"success": extras["success"].bool(), "object_index": extras["object_index"],
+               "episode_time_to_success": episode["time_to_success"].float()}
     else:
       done = terminated | truncated
       self._return += reward
@@ -61,11 +64,19 @@ class LocalEnvs(EnvGroup):
       success = torch.zeros_like(done)
       self._return[done] = 0.0
       self._length[done] = 0
-      terms = {}
+      terms = self._reward_terms()
+      grasp = {}
     self._last_obs = flatten_obs(obs)
     return StepBatch(obs=self._last_obs, reward=reward.float(), terminated=terminated.bool(),
                      truncated=truncated.bool(), episode_return=ret, episode_length=length,
-                     episode_success=success.bool(), reward_terms=terms)
+                     episode_success=success.bool(), reward_terms=terms, **grasp)
+
+  def _reward_terms(self) -> dict[str, torch.Tensor]:
+    """{term: [N] float32} this step's weighted reward of each term of mjlab's reward manager, scaled as
+    mjlab scales the reward it returns (by dt when `scale_rewards_by_dt`)."""
+    manager = self.env.reward_manager
+    scale = self.env.step_dt if self.env.cfg.scale_rewards_by_dt else 1.0
+    return {name: manager._step_reward[:, i].float() * scale for i, name in enumerate(manager.active_terms)}
 
   def close(self) -> None:
     self.env.close()

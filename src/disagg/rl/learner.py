@@ -51,10 +51,11 @@ class LearnerCfg:
 
 
 def default_groups(names: tuple[str, ...], images: tuple[str, ...]) -> tuple[tuple[str, ...], tuple[str, ...]]:
-  """Actor and critic groups for our tasks (proprio / privileged) or mjlab's (actor / critic)."""
+  """Actor and critic groups for our tasks (proprio [+ object] [+ images] / proprio + privileged) or mjlab's
+  (actor / critic). 'object' is the state teacher's noisy view of the object, which vision tasks lack."""
   if "proprio" in names:
     critic = ("proprio", "privileged") if "privileged" in names else ("proprio",)
-    return ("proprio", *images), critic
+    return ("proprio", *(("object",) if "object" in names else ()), *images), critic
   if "actor" in names:
     return ("actor", *images), ("critic",) if "critic" in names else ("actor",)
   raise ValueError(f"observation groups {names}: set --actor-groups and --critic-groups")

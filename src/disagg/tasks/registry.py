@@ -30,22 +30,27 @@ def task_cfg(name: str) -> GraspTaskCfg:
 
 
 def make_env(name: str, num_envs: int, device: str = "cpu", cfg: GraspTaskCfg | None = None,
-             play: bool = False, seed: int | None = None) -> GraspEnv:
-  """Build a named task's env; `cfg` overrides its default config (its `kind` must match the name)."""
+             play: bool = False, seed: int | None = None, env_offset: int = 0) -> GraspEnv:
+  """Build a named task's env; `cfg` overrides its default config (its `kind` must match the name).
+
+  `env_offset` is the index of its first env among all the run's envs: world i holds object
+  (env_offset + i) mod K, so several simulators together cover the object set."""
   default = task_cfg(name)
   cfg = copy.deepcopy(cfg) if cfg is not None else default
   if cfg.kind != default.kind:
     raise ValueError(f"task {name} has sensors '{default.kind}', the config given has '{cfg.kind}'")
-  env_cfg = make_env_cfg(cfg, num_envs, play=play)
+  env_cfg = make_env_cfg(cfg, num_envs, play=play, env_offset=env_offset)
   env_cfg.seed = seed
-  return GraspEnv(env_cfg, device=device, goal=cfg.table.goal,
-                  success_threshold=cfg.rewards.success_threshold)
+  num_objects = len(env_cfg.scene.entities["object"].variants)
+  return GraspEnv(env_cfg, device=device, goal=cfg.table.goal, success_threshold=cfg.rewards.success_threshold,
+                  num_objects=num_objects, env_offset=env_offset)
 
 
 def _rsl_rl_cfg(name: str) -> RslRlOnPolicyRunnerCfg:
   """Lets mjlab's own `train` script run the state task with rsl_rl (our learner is `disagg train`)."""
   cfg = RslRlOnPolicyRunnerCfg(experiment_name=name.lower())
-  return replace(cfg, obs_groups={"actor": ("proprio",), "critic": ("proprio", "privileged")})
+  actor = ("proprio", "object") if GRASP_TASKS[name] == "state" else ("proprio",)
+  return replace(cfg, obs_groups={"actor": actor, "critic": ("proprio", "privileged")})
 
 
 def register_with_mjlab() -> None:

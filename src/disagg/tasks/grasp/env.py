@@ -2,10 +2,13 @@
 
 After every `step`, `extras` holds, besides mjlab's `log`:
   `reward_terms`: {term: [N] float} this step's weighted reward of each term,
-  `success`:      [N] bool, the object within the success threshold of the goal (judged before an
+  `success`:      [N] bool, the object within the success threshold of the goal now (judged before an
                   auto-reset, so a world that succeeded on its last step says so),
-  `episode`:      {`done`: [N] bool, `return`: [N], `length`: [N] int, `success`: [N] bool} for the
-                  episodes that ended this step (meaningful where `done`; `success`: ever succeeded).
+  `object_index`: [N] int64, which object of the set each world holds,
+  `episode`:      {`done`: [N] bool, `return`: [N], `length`: [N] int, `success`: [N] bool,
+                  `time_to_success`: [N] float} for the episodes that ended this step (meaningful where
+                  `done`): `success` says the episode ended with a held success (the object at the goal
+                  for `hold_s`), `time_to_success` when that stay at the goal began [s] (-1: no success).
 """
 
 from __future__ import annotations
@@ -14,18 +17,25 @@ import torch
 from mjlab.envs import ManagerBasedRlEnv
 
 from disagg.tasks.grasp import mdp
+from disagg.tasks.grasp.env_cfg import SUCCESS_TERM
+
+NO_SUCCESS = -1.0
+"""`time_to_success` of an episode that did not end with a held success."""
 
 
 class GraspEnv(ManagerBasedRlEnv):
   def __init__(self, cfg, device: str, goal: tuple[float, float, float], success_threshold: float,
-               **kwargs) -> None:
+               num_objects: int, env_offset: int = 0, **kwargs) -> None:
     self._goal = goal
     self._success_threshold = success_threshold
+    self.num_objects = num_objects
     super().__init__(cfg=cfg, device=device, **kwargs)
     n = self.num_envs
+    self.object_index = mdp.object_index(self, num_objects, env_offset)  # [N] int64
     self._episode_return = torch.zeros(n, device=self.device)
-    self._episode_success = torch.zeros(n, dtype=torch.bool, device=self.device)
     self._final_success = torch.zeros(n, dtype=torch.bool, device=self.device)
+    self._final_held = torch.zeros(n, dtype=torch.bool, device=self.device)
+    self._final_arrival = torch.zeros(n, device=self.device)
     self._final_length = torch.zeros(n, dtype=torch.long, device=self.device)
 
   def success(self) -> torch.Tensor:
@@ -35,24 +45,28 @@ class GraspEnv(ManagerBasedRlEnv):
   def _reset_idx(self, env_ids: torch.Tensor | None = None) -> None:
     # Called on the terminal state, before mjlab resets it: keep what the episode ended with.
     if env_ids is not None:
+      hold = self.termination_manager.get_term_cfg(SUCCESS_TERM).func
       self._final_success[env_ids] = self.success()[env_ids]
+      self._final_held[env_ids] = self.termination_manager.get_term(SUCCESS_TERM)[env_ids]
+      self._final_arrival[env_ids] = hold.arrival_s[env_ids]
       self._final_length[env_ids] = self.episode_length_buf[env_ids]
     super()._reset_idx(env_ids)
 
   def step(self, action: torch.Tensor):
     obs, reward, terminated, truncated, extras = super().step(action)
     done = terminated | truncated
-    success = torch.where(done, self._final_success, self.success())
     self._episode_return += reward
-    self._episode_success |= success
+    held = done & self._final_held
     extras["reward_terms"] = {name: self.reward_manager._step_reward[:, i] * self.step_dt_scale
                               for i, name in enumerate(self.reward_manager.active_terms)}
-    extras["success"] = success
+    extras["success"] = torch.where(done, self._final_success, self.success())
+    extras["object_index"] = self.object_index
     extras["episode"] = {"done": done, "return": self._episode_return.clone(),
                          "length": torch.where(done, self._final_length, self.episode_length_buf),
-                         "success": self._episode_success.clone()}
+                         "success": held,
+                         "time_to_success": torch.where(held, self._final_arrival,
+                                                        torch.full_like(self._final_arrival, NO_SUCCESS))}
     self._episode_return[done] = 0.0
-    self._episode_success[done] = False
     return obs, reward, terminated, truncated, extras
 
   @property

@@ -34,6 +34,8 @@ TaskKind = Literal["state", "depth", "stereo_rgb"]
 SCENE_ENTITY = "table"
 """Entity holding the floor, the table and the cameras."""
 FINGERTIP_SENSOR = "fingertip_contact"
+SUCCESS_TERM = "success"
+"""Termination term of a held success (`GraspEnv` reads its state)."""
 
 
 @dataclass
@@ -77,6 +79,15 @@ class RewardsCfg:
   """Overall reward scale."""
   success_threshold: float = 0.1
   """Success: the object within this distance of the goal [m]."""
+  hold_s: float = 2.0
+  """A success counts (and the episode resets) once the object has stayed at the goal this long [s]
+  (the paper: 2 in its distillation protocol, 10 in its ADR runs)."""
+
+  def __post_init__(self) -> None:
+    if self.success_threshold <= 0:
+      raise ValueError(f"--env.rewards.success-threshold {self.success_threshold}: must be > 0")
+    if self.hold_s <= 0:
+      raise ValueError(f"--env.rewards.hold-s {self.hold_s}: must be > 0")
 
 
 @dataclass
@@ -133,9 +144,10 @@ def scene_spec(task: GraspTaskCfg) -> mujoco.MjSpec:
   return spec
 
 
-def _observations(task: GraspTaskCfg, num_objects: int, sizes: tuple[float, ...], noise: bool) -> dict:
+def _observations(task: GraspTaskCfg, sizes: tuple[float, ...], env_offset: int, noise: bool) -> dict:
   goal = task.table.goal
   ranges = task.randomization.initial if noise else nominal()
+  identity = {"num_objects": len(sizes), "env_offset": env_offset}
 
   def uniform(width: float):
     return UniformNoiseCfg(n_min=-width, n_max=width) if width > 0 else None
@@ -147,10 +159,13 @@ def _observations(task: GraspTaskCfg, num_objects: int, sizes: tuple[float, ...]
     "last_action": ObservationTermCfg(func=mjlab_mdp.last_action),
     "goal": ObservationTermCfg(func=mdp.goal_pos, params={"goal": goal}),
   }
+  # The critic sees proprio and this group: the noiseless joint state here makes that the whole state.
   privileged = {
+    "joint_pos": ObservationTermCfg(func=mdp.joint_pos),
+    "joint_vel": ObservationTermCfg(func=mdp.joint_vel),
     "object_pose_vel": ObservationTermCfg(func=mdp.object_pose_vel),
-    "object_identity": ObservationTermCfg(func=mdp.object_identity,
-                                          params={"num_objects": num_objects, "sizes": sizes}),
+    "object_onehot": ObservationTermCfg(func=mdp.object_onehot, params=identity),
+    "object_scale": ObservationTermCfg(func=mdp.object_scale, params={"sizes": sizes, "env_offset": env_offset}),
     "fingertip_forces": ObservationTermCfg(func=mdp.fingertip_forces, params={"sensor_name": FINGERTIP_SENSOR}),
     "joint_torques": ObservationTermCfg(func=mdp.joint_torques),
   }
@@ -158,6 +173,15 @@ def _observations(task: GraspTaskCfg, num_objects: int, sizes: tuple[float, ...]
     "proprio": ObservationGroupCfg(proprio, enable_corruption=noise),
     "privileged": ObservationGroupCfg(privileged, enable_corruption=False),
   }
+  if task.kind == "state":  # DextrAH's teacher: what a vision policy would have to infer from its images
+    pose = ObservationTermCfg(func=mdp.noisy_object_pose, params={
+      "pos_noise": ranges.object_pos_noise, "pos_bias": ranges.object_pos_bias,
+      "rot_noise": ranges.object_rot_noise, "rot_bias": ranges.object_rot_bias})
+    groups["object"] = ObservationGroupCfg({
+      "pose": pose,
+      "onehot": ObservationTermCfg(func=mdp.object_onehot, params=identity),
+      "scale": ObservationTermCfg(func=mdp.object_scale, params={"sizes": sizes, "env_offset": env_offset}),
+    }, enable_corruption=False)
   cam = task.camera
   if task.kind == "depth":
     term = ObservationTermCfg(func=mdp.depth_mm, params={"sensor_name": DEPTH_CAMERA, "near": cam.near,
@@ -182,10 +206,13 @@ def _rewards(task: GraspTaskCfg) -> dict[str, RewardTermCfg]:
   }
 
 
-def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False) -> ManagerBasedRlEnvCfg:
-  """The mjlab env config of `task` with `num_envs` worlds (play: no randomization, endless episodes)."""
+def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False, env_offset: int = 0) -> ManagerBasedRlEnvCfg:
+  """The mjlab env config of `task` with `num_envs` worlds (play: no randomization, endless episodes);
+  its first world is env `env_offset` of the run, which decides the objects its worlds hold."""
   if num_envs < 1:
     raise ValueError(f"--num-envs {num_envs}: must be >= 1")
+  if env_offset < 0:
+    raise ValueError(f"env offset {env_offset}: must be >= 0")
   objects = load_objects(task.objects)
   sizes = tuple(obj.size for obj in objects)
   randomize = task.randomization.enabled and not play
@@ -214,11 +241,11 @@ def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False) -> Manag
       entities={
         SCENE_ENTITY: EntityCfg(spec_fn=lambda: scene_spec(task)),
         "robot": kuka_allegro_cfg(task.robot),
-        "object": objects_entity_cfg(objects, task.objects.density),
+        "object": objects_entity_cfg(objects, task.objects.density, env_offset),
       },
       sensors=sensors,
     ),
-    observations=_observations(task, len(objects), sizes, noise=randomize),
+    observations=_observations(task, sizes, env_offset, noise=randomize),
     actions={"arm_hand": action},
     events=events,
     rewards=_rewards(task),
@@ -226,6 +253,11 @@ def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False) -> Manag
       "time_out": TerminationTermCfg(func=mjlab_mdp.time_out, time_out=True),
       "object_out": TerminationTermCfg(func=mdp.object_out_of_workspace,
                                        params={"lo": t.workspace_lo, "hi": t.workspace_hi}),
+      # A held success ends the episode as a time limit does (DextrAH's distillation: a time-out): the
+      # value bootstraps, so ending early on success costs the policy no return it would have had.
+      SUCCESS_TERM: TerminationTermCfg(func=mdp.success_hold, time_out=True,
+                                       params={"goal": t.goal, "threshold": task.rewards.success_threshold,
+                                               "hold_s": task.rewards.hold_s}),
     },
     sim=SimulationCfg(nconmax=task.nconmax, njmax=task.njmax,
                       mujoco=MujocoCfg(timestep=task.physics_dt, cone="elliptic", impratio=10.0)),

@@ -77,11 +77,44 @@ def object_pose_vel(env) -> torch.Tensor:
                     data.root_link_ang_vel_w], dim=-1)
 
 
-def object_identity(env, num_objects: int, sizes: tuple[float, ...]) -> torch.Tensor:
-  """[N, 2] object index / num_objects and its largest extent [m] (worlds take objects round-robin)."""
-  index = torch.arange(env.num_envs, device=env.device) % num_objects
-  size = torch.tensor(sizes, device=env.device)[index]
-  return torch.stack([index.float() / num_objects, size], dim=-1)
+def object_index(env, num_objects: int, env_offset: int) -> torch.Tensor:
+  """[N] int64 the object each world holds (`objects.object_indices`: global env index mod K)."""
+  return (torch.arange(env.num_envs, device=env.device) + env_offset) % num_objects
+
+
+def object_onehot(env, num_objects: int, env_offset: int) -> torch.Tensor:
+  """[N, K] one-hot of the object each world holds."""
+  return torch.nn.functional.one_hot(object_index(env, num_objects, env_offset), num_objects).float()
+
+
+def object_scale(env, sizes: tuple[float, ...], env_offset: int) -> torch.Tensor:
+  """[N, 1] largest extent of each world's object [m]."""
+  return torch.tensor(sizes, device=env.device)[object_index(env, len(sizes), env_offset)].unsqueeze(-1)
+
+
+class noisy_object_pose:
+  """[N, 7] object position and quaternion (w, x, y, z) as DextrAH's teacher sees them: plus a uniform
+  offset drawn per episode and uniform noise drawn per step (the quaternion is renormalized)."""
+
+  def __init__(self, cfg, env) -> None:
+    self.pos_bias_width = cfg.params["pos_bias"]
+    self.rot_bias_width = cfg.params["rot_bias"]
+    self.pos_bias = torch.zeros(env.num_envs, 3, device=env.device)  # [N, 3] float32
+    self.rot_bias = torch.zeros(env.num_envs, 4, device=env.device)  # [N, 4] float32
+
+  def reset(self, env_ids=None) -> None:
+    ids = slice(None) if env_ids is None else env_ids
+    n = self.pos_bias[ids].shape[0]
+    device = self.pos_bias.device
+    self.pos_bias[ids] = sample_uniform(-self.pos_bias_width, self.pos_bias_width, (n, 3), device)
+    self.rot_bias[ids] = sample_uniform(-self.rot_bias_width, self.rot_bias_width, (n, 4), device)
+
+  def __call__(self, env, pos_noise: float, pos_bias: float, rot_noise: float, rot_bias: float) -> torch.Tensor:
+    del pos_bias, rot_bias  # drawn per episode in `reset`
+    pos = object_pos(env) + self.pos_bias + sample_uniform(-pos_noise, pos_noise, (env.num_envs, 3), env.device)
+    quat = _object(env).data.root_link_quat_w + self.rot_bias
+    quat = quat + sample_uniform(-rot_noise, rot_noise, (env.num_envs, 4), env.device)
+    return torch.cat([pos, torch.nn.functional.normalize(quat, dim=-1)], dim=-1)
 
 
 def fingertip_forces(env, sensor_name: str) -> torch.Tensor:
@@ -161,6 +194,30 @@ def success(env, goal: tuple[float, float, float], threshold: float) -> torch.Te
   return (_goal_distance(env, goal) < threshold).float()
 
 
+class success_hold:
+  """The object has stayed within `threshold` of the goal for `hold_s` (the paper's success, then a reset).
+
+  `arrival_s` [N] holds when the current stay began (episode time [s]), `held_s` [N] how long it lasts."""
+
+  def __init__(self, cfg, env) -> None:
+    del cfg
+    self.held_s = torch.zeros(env.num_envs, device=env.device)  # [N] float32
+    self.arrival_s = torch.zeros(env.num_envs, device=env.device)  # [N] float32
+
+  def reset(self, env_ids=None) -> None:
+    ids = slice(None) if env_ids is None else env_ids
+    self.held_s[ids] = 0.0
+    self.arrival_s[ids] = 0.0
+
+  def __call__(self, env, goal: tuple[float, float, float], threshold: float, hold_s: float) -> torch.Tensor:
+    inside = _goal_distance(env, goal) < threshold
+    now = env.episode_length_buf.float() * env.step_dt
+    self.arrival_s = torch.where(inside & (self.held_s == 0), now, self.arrival_s)
+    self.held_s = torch.where(inside, self.held_s + env.step_dt, torch.zeros_like(self.held_s))
+    # Half a step of slack: held_s sums step_dt in float32 and must reach hold_s after hold_s / dt steps.
+    return self.held_s >= hold_s - 0.5 * env.step_dt
+
+
 # Terminations.
 
 
@@ -175,13 +232,40 @@ def object_out_of_workspace(env, lo: tuple[float, float, float], hi: tuple[float
 # Events.
 
 
-def wrench_near_hand(env, env_ids, radius: float, force: tuple[float, float],
-                     torque: tuple[float, float]) -> None:
-  """A random force and torque on the object while it is within `radius` of the palm (DextrAH)."""
-  if env_ids is None:
-    env_ids = torch.arange(env.num_envs, device=env.device)
-  near = (hand_points(env)[env_ids, 0] - object_pos(env)[env_ids]).norm(dim=-1) < radius
-  shape = (len(env_ids), 1, 3)
-  forces = sample_uniform(*force, shape, env.device) * near.view(-1, 1, 1)
-  torques = sample_uniform(*torque, shape, env.device) * near.view(-1, 1, 1)
-  _object(env).write_external_wrench_to_sim(forces, torques, env_ids=env_ids, body_ids=[0])
+class object_disturbance:
+  """DextrAH's disturbance: a force of the object's mass times an acceleration drawn from [0, max_accel],
+  in a random direction, and a torque of that magnitude times `torsional_radius`, redrawn every
+  `resample_s`; it acts only while every hand point is within `radius` of the object, judged each step
+  (zero from the step the hand is farther)."""
+
+  def __init__(self, cfg, env) -> None:
+    del cfg
+    n = env.num_envs
+    self.force = torch.zeros(n, 3, device=env.device)  # [N, 3] float32, newtons
+    self.torque = torch.zeros(n, 3, device=env.device)  # [N, 3] float32, newton-metres
+    self.time_left = torch.zeros(n, device=env.device)  # [N] float32, seconds to the next draw
+    self.body_id = _object(env).indexing.body_ids[:1]
+
+  def reset(self, env_ids=None) -> None:
+    ids = slice(None) if env_ids is None else env_ids
+    self.force[ids] = 0.0
+    self.torque[ids] = 0.0
+    self.time_left[ids] = 0.0
+
+  def _direction(self, n: int) -> torch.Tensor:
+    return torch.nn.functional.normalize(torch.randn(n, 3, device=self.force.device), dim=-1)
+
+  def __call__(self, env, env_ids, max_accel: float, radius: float, resample_s: float,
+               torsional_radius: float) -> None:
+    del env_ids  # a step event acts on every env
+    due = (self.time_left <= 0).nonzero().flatten()
+    if len(due) > 0:
+      mass = env.sim.model.body_mass[due, self.body_id[0]]  # [D] this world's (randomized) object mass
+      magnitude = mass * max_accel * torch.rand(len(due), device=env.device)
+      self.force[due] = magnitude.unsqueeze(-1) * self._direction(len(due))
+      self.torque[due] = (magnitude * torsional_radius).unsqueeze(-1) * self._direction(len(due))
+      self.time_left[due] = resample_s
+    self.time_left -= env.step_dt
+    near = (_hand_distance(env) <= radius).float().unsqueeze(-1)  # [N, 1]
+    _object(env).write_external_wrench_to_sim((self.force * near).unsqueeze(1), (self.torque * near).unsqueeze(1),
+                                              body_ids=[0])

@@ -1,7 +1,8 @@
 """The object set: a seeded procedural set of convex shapes, or a folder of OBJ/STL meshes.
 
 Every object is a mesh (primitives included) so that mjlab's per-world variants can swap one object for
-another in each world; worlds take objects round-robin (world i holds object i mod K).
+another in each world; worlds take objects round-robin over the run's global env index (env g holds
+object g mod K), so S simulators of E envs each cover the whole set once S * E >= K.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ MESH_SUFFIXES = (".obj", ".stl")
 """File types `--objects` loads."""
 OBJECT_BODY = "object"
 """Name of the object's body inside its entity."""
+CONTACT_PRIORITY = 1
+"""Contact priority of the object's geoms: above the table's and the robot's (0), so MuJoCo gives every
+contact of the object the object's own friction instead of the larger of the two geoms' values."""
 
 
 class ObjectSetError(ValueError):
@@ -50,6 +54,8 @@ class ObjectsCfg:
   """Points sampled for a procedural random convex hull."""
   min_volume: float = 1e-9
   """Convex-hull volume [m^3] under which a mesh counts as degenerate (flat or a line)."""
+  min_thickness: float = 0.003
+  """Thinnest extent [m] a mesh may have at the smallest size of `size_range` (thinner: no grasp)."""
 
   def __post_init__(self) -> None:
     if self.num_objects < 1:
@@ -59,6 +65,8 @@ class ObjectsCfg:
       raise ValueError(f"--size-range {self.size_range}: must satisfy 0 < min <= max")
     if self.density <= 0:
       raise ValueError(f"--density {self.density}: must be > 0")
+    if not 0 <= self.min_thickness <= lo:
+      raise ValueError(f"--min-thickness {self.min_thickness}: must lie in [0, {lo}] (the smallest size)")
 
 
 @dataclass
@@ -129,6 +137,11 @@ def _load_mesh(path: Path, cfg: ObjectsCfg) -> trimesh.Trimesh:
     raise ObjectSetError(f"degenerate mesh {path}: no convex hull ({err})") from err
   if hull_volume * cfg.size_range[0] ** 3 < cfg.min_volume:
     raise ObjectSetError(f"degenerate mesh {path}: it is flat (convex hull has no volume)")
+  thinnest = float(np.min(mesh.extents)) / extent * cfg.size_range[0]
+  if thinnest < cfg.min_thickness:
+    raise ObjectSetError(
+      f"mesh {path} cannot be scaled into --size-range {cfg.size_range}: at {cfg.size_range[0]} m its "
+      f"thinnest extent is {thinnest * 1000:.1f} mm, under --min-thickness {cfg.min_thickness} m")
   return mesh
 
 
@@ -187,16 +200,21 @@ def object_spec(obj: ObjectMesh, density: float) -> mujoco.MjSpec:
     _add_mesh(spec, f"{obj.name}_c{k}", part)
     body.add_geom(name=f"collision_{k}", type=mujoco.mjtGeom.mjGEOM_MESH,
                   meshname=f"{obj.name}_c{k}", density=density, group=0 if single else 3,
-                  rgba=(0.8, 0.4, 0.2, 1.0), condim=4)
+                  rgba=(0.8, 0.4, 0.2, 1.0), condim=4, priority=CONTACT_PRIORITY)
   return spec
 
 
-def round_robin(num_objects: int) -> Callable[[int], list[int]]:
-  """World i holds object i mod `num_objects`."""
-  return lambda num_envs: [i % num_objects for i in range(num_envs)]
+def object_indices(num_envs: int, num_objects: int, env_offset: int = 0) -> list[int]:
+  """The object of each of `num_envs` worlds whose first is env `env_offset` of the run: (offset + i) mod K."""
+  return [(env_offset + i) % num_objects for i in range(num_envs)]
 
 
-def objects_entity_cfg(objects: list[ObjectMesh], density: float) -> EntityCfg:
+def round_robin(num_objects: int, env_offset: int = 0) -> Callable[[int], list[int]]:
+  """World i holds object (env_offset + i) mod `num_objects`."""
+  return lambda num_envs: object_indices(num_envs, num_objects, env_offset)
+
+
+def objects_entity_cfg(objects: list[ObjectMesh], density: float, env_offset: int = 0) -> EntityCfg:
   """One object entity whose mesh differs per world (mjlab `VariantEntityCfg`)."""
   variants = {obj.name: (lambda o=obj: object_spec(o, density)) for obj in objects}
-  return VariantEntityCfg(variants=variants, assignment=round_robin(len(objects)))
+  return VariantEntityCfg(variants=variants, assignment=round_robin(len(objects), env_offset))

@@ -21,10 +21,12 @@ Range = tuple[float, float]
 
 @dataclass
 class RandRanges:
-  """One setting of every randomized quantity; (lo, hi) pairs, sampled uniformly."""
+  """One setting of every randomized quantity; (lo, hi) pairs are sampled uniformly, single floats are
+  half-widths or largest values (0 turns that randomization off)."""
 
   friction_scale: Range = (0.9, 1.1)
-  """Scale of the sliding friction of every robot, object and table geom."""
+  """Scale of the object's sliding friction: every contact of the object (table and fingers) uses it,
+  since the object's geoms have the higher contact priority. The robot's geoms get the same scale."""
   object_mass_scale: Range = (0.9, 1.1)
   """Scale of the object's mass and inertia (uniform density change)."""
   joint_stiffness_scale: Range = (0.95, 1.05)
@@ -39,21 +41,54 @@ class RandRanges:
   """Object spawn offset along y from the table centre [m]."""
   spawn_rotation: float = math.pi
   """Largest object spawn rotation about each axis [rad]."""
+  joint_pos_reset: float = 0.02
+  """Half-width of the uniform offset of every joint from its home position at reset [rad]."""
+  joint_vel_reset: float = 0.05
+  """Half-width of the uniform joint velocity at reset [rad/s]."""
   joint_pos_noise: float = 0.005
   """Uniform noise half-width on observed joint positions [rad]."""
   joint_vel_noise: float = 0.05
   """Uniform noise half-width on observed joint velocities [rad/s]."""
-  wrench_force: Range = (-1.0, 1.0)
-  """Random force per axis on the object near the hand [N]."""
-  wrench_torque: Range = (-0.05, 0.05)
-  """Random torque per axis on the object near the hand [Nm]."""
+  object_pos_noise: float = 0.002
+  """Per-step uniform noise half-width on the teacher's observed object position [m]."""
+  object_pos_bias: float = 0.0
+  """Half-width of a uniform per-episode offset of the teacher's observed object position [m]."""
+  object_rot_noise: float = 0.01
+  """Per-step uniform noise half-width on each component of the teacher's observed object quaternion."""
+  object_rot_bias: float = 0.0
+  """Half-width of a uniform per-episode offset of each component of that quaternion."""
+  wrench_accel: float = 0.0
+  """Largest acceleration of the random disturbance on the object near the hand [m/s^2]: the force is
+  the object's mass times an acceleration drawn from [0, wrench_accel] in a random direction."""
+
+  def __post_init__(self) -> None:
+    for f in fields(self):
+      value = getattr(self, f.name)
+      flag = f"--env.randomization.{{initial,terminal}}.{f.name.replace('_', '-')}"
+      if isinstance(value, tuple):
+        lo, hi = value
+        if lo > hi:
+          raise ValueError(f"{flag} {value}: must satisfy lo <= hi")
+        if f.name in _POSITIVE and lo <= 0:
+          raise ValueError(f"{flag} {value}: a scale must be > 0")
+        if f.name in _NON_NEGATIVE and lo < 0:
+          raise ValueError(f"{flag} {value}: must be >= 0")
+      elif value < 0:
+        raise ValueError(f"{flag} {value}: must be >= 0")
+
+
+_POSITIVE = ("friction_scale", "object_mass_scale", "joint_stiffness_scale", "joint_damping_scale")
+"""Range fields that scale a physical quantity."""
+_NON_NEGATIVE = ("joint_friction",)
+"""Range fields that set a physical quantity that cannot be negative."""
 
 
 def _terminal() -> RandRanges:
   return RandRanges(friction_scale=(0.5, 1.5), object_mass_scale=(0.5, 2.0), joint_stiffness_scale=(0.8, 1.2),
                     joint_damping_scale=(0.7, 1.3), joint_friction=(0.0, 0.05), spawn_x=(-0.1, 0.1),
-                    spawn_y=(-0.15, 0.15), joint_pos_noise=0.02, joint_vel_noise=0.2,
-                    wrench_force=(-3.0, 3.0), wrench_torque=(-0.2, 0.2))
+                    spawn_y=(-0.15, 0.15), joint_pos_reset=0.35, joint_vel_reset=1.0, joint_pos_noise=0.02,
+                    joint_vel_noise=0.2, object_pos_noise=0.03, object_pos_bias=0.02, object_rot_noise=0.1,
+                    object_rot_bias=0.08, wrench_accel=10.0)
 
 
 @dataclass
@@ -64,12 +99,20 @@ class RandomizationCfg:
   """Ranges at the start of training (ADR progress 0)."""
   terminal: RandRanges = field(default_factory=_terminal)
   """Ranges at full ADR progress (1)."""
-  wrench_radius: float = 0.12
-  """The wrench acts while the object is this close to the palm [m]."""
-  wrench_interval_s: Range = (0.5, 1.5)
-  """Time between wrench resamples [s]."""
+  wrench_radius: float = 0.3
+  """The disturbance acts while every hand point (palm, fingertips) is this close to the object [m]
+  (DextrAH: 0.3); it is zero from the step the hand is farther."""
+  wrench_resample_s: float = 1.0
+  """Time between draws of the disturbance's direction and magnitude [s] (DextrAH: 1 s)."""
+  wrench_torsional_radius: float = 0.01
+  """The disturbance torque is the force's magnitude times this lever arm, in a random direction [m]."""
   enabled: bool = True
   """False: every randomization off (nominal physics, no noise, no wrench, fixed spawn)."""
+
+  def __post_init__(self) -> None:
+    for name in ("wrench_radius", "wrench_resample_s", "wrench_torsional_radius"):
+      if getattr(self, name) <= 0:
+        raise ValueError(f"--env.randomization.{name.replace('_', '-')} {getattr(self, name)}: must be > 0")
 
   def ranges_at(self, alpha: float) -> RandRanges:
     """Linear interpolation between `initial` (alpha 0) and `terminal` (alpha 1)."""
@@ -86,23 +129,26 @@ class RandomizationCfg:
 
 
 def nominal() -> RandRanges:
-  """No randomization: unit scales, zero noise and wrench, spawn at the centre."""
+  """No randomization: unit scales, zero noise and wrench, spawn at the centre, robot at home."""
   return RandRanges(friction_scale=(1.0, 1.0), object_mass_scale=(1.0, 1.0), joint_stiffness_scale=(1.0, 1.0),
                     joint_damping_scale=(1.0, 1.0), joint_friction=(0.0, 0.0), spawn_x=(0.0, 0.0),
-                    spawn_y=(0.0, 0.0), spawn_rotation=0.0, joint_pos_noise=0.0, joint_vel_noise=0.0,
-                    wrench_force=(0.0, 0.0), wrench_torque=(0.0, 0.0))
+                    spawn_y=(0.0, 0.0), spawn_rotation=0.0, joint_pos_reset=0.0, joint_vel_reset=0.0,
+                    joint_pos_noise=0.0, joint_vel_noise=0.0, object_pos_noise=0.0, object_pos_bias=0.0,
+                    object_rot_noise=0.0, object_rot_bias=0.0, wrench_accel=0.0)
 
 
 def randomization_events(r: RandRanges, cfg: RandomizationCfg, spawn_center: tuple[float, float, float],
                          camera_jitter: tuple[float, float], camera_names: tuple[str, ...],
                          camera_entity: str) -> dict[str, EventTermCfg]:
-  """Reset-time events: the object's spawn pose, physics randomization, camera jitter; the wrench."""
+  """Reset-time events: the robot's and the object's start state, physics randomization, camera jitter;
+  and the per-step disturbance on the object."""
   obj = SceneEntityCfg("object")
   cx, cy, cz = spawn_center
   rot = (-r.spawn_rotation, r.spawn_rotation)
   events = {
     "reset_robot": EventTermCfg(func=mjlab_mdp.reset_joints_by_offset, mode="reset",
-                                params={"position_range": (0.0, 0.0), "velocity_range": (0.0, 0.0),
+                                params={"position_range": (-r.joint_pos_reset, r.joint_pos_reset),
+                                        "velocity_range": (-r.joint_vel_reset, r.joint_vel_reset),
                                         "asset_cfg": SceneEntityCfg("robot", joint_names=(".*",))}),
     "reset_object": EventTermCfg(
       func=mjlab_mdp.reset_root_state_uniform, mode="reset",
@@ -135,9 +181,9 @@ def randomization_events(r: RandRanges, cfg: RandomizationCfg, spawn_center: tup
     events["camera_rot"] = EventTermCfg(func=dr.cam_quat, mode="reset", params={
       "roll_range": (-rot_jitter, rot_jitter), "pitch_range": (-rot_jitter, rot_jitter),
       "yaw_range": (-rot_jitter, rot_jitter), "asset_cfg": cams})
-  if any(r.wrench_force) or any(r.wrench_torque):
-    events["wrench"] = EventTermCfg(func=mdp.wrench_near_hand, mode="interval",
-                                    interval_range_s=cfg.wrench_interval_s,
-                                    params={"radius": cfg.wrench_radius, "force": r.wrench_force,
-                                            "torque": r.wrench_torque})
+  # Present even at zero acceleration, so that a curriculum widening `wrench_accel` finds the term.
+  events["wrench"] = EventTermCfg(func=mdp.object_disturbance, mode="step",
+                                  params={"max_accel": r.wrench_accel, "radius": cfg.wrench_radius,
+                                          "resample_s": cfg.wrench_resample_s,
+                                          "torsional_radius": cfg.wrench_torsional_radius})
   return events
