@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
 from disagg.rl.learner import LearnerCfg
+from disagg.rl.models import ModelCfg
 from disagg.runtime.topology import TopologyCfg
 from disagg.tasks.grasp import GraspTaskCfg
 from disagg.tasks.grasp.cameras import parse_resolution
@@ -100,3 +101,14 @@ class TrainCfg(TaskSelect):
   """Parallel environments (worlds) of each simulating rank: per sim, or per colocated rank."""
   topology: Annotated[TopologyCfg, tyro.conf.OmitArgPrefixes] = field(default_factory=TopologyCfg)
   """Simulator and learner ranks, devices, timeouts (flags --sims, --learners, --step-timeout, ...)."""
+
+  def resolved_learner_cfg(self) -> LearnerCfg:
+    """--learner with the task's own network defaults (the toys' small ones) in every --learner.model field
+    left at its global default (a field set to the global default's value counts as left)."""
+    from disagg.tasks.toy import TOY_MODEL, TOY_TASKS
+
+    if self.task not in TOY_TASKS:
+      return self.learner
+    default = ModelCfg()
+    given = {k: v for k, v in asdict(self.learner.model).items() if v != getattr(default, k)}
+    return replace(self.learner, model=replace(default, **(TOY_MODEL | given)))

@@ -161,3 +161,8 @@ class PixelReachEnvs(_ToyEnvs):
 
 TOY_TASKS = {"Disagg-Toy-Memory": MemoryEnvs, "Disagg-Toy-PixelReach": PixelReachEnvs}
 """Toy task name -> env-group class."""
+
+TOY_MODEL: dict[str, object] = {"conv_channels": (8, 16), "actor_rnn_hidden": 64, "actor_rnn_layers": 1,
+                                "actor_mlp": (64,), "critic_rnn_hidden": 64, "critic_mlp": (64,)}
+"""The network (ModelCfg fields) the toy tasks default to: a 64-unit LSTM and MLP solve them, and the
+paper's 2 x 1024 LSTM would make a toy iteration take tens of seconds on a laptop's CPU."""
