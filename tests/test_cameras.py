@@ -55,3 +55,14 @@ def test_dropout_rate_matches_its_probability():
   torch.manual_seed(0)
   noisy = corrupt_depth(torch.full((8, 1, 120, 160), 0.9), DepthNoiseCfg(dropout_prob=0.1), 0.5, 1.3)
   assert (noisy == 1.3).float().mean().item() == pytest.approx(0.1, abs=0.01)
+
+
+def test_compiled_depth_camera_has_the_configured_fovy(envs):
+  env = envs("Disagg-Grasp-KukaAllegro-Depth", resolution="80x60")
+  cam = env.sim.mj_model.camera("table/depth_cam")
+  assert cam.fovy[0] == pytest.approx(CameraCfg(resolution="80x60").fovy_deg)
+  fovy = env.sim.model.cam_fovy
+  per_world = fovy[:, cam.id] if fovy.ndim == 2 else fovy[cam.id].expand(env.num_envs)
+  assert torch.allclose(per_world.float(), torch.tensor(CameraCfg(resolution="80x60").fovy_deg))
+  sensor = env.scene["depth_cam"]
+  assert tuple(sensor.data.depth.shape[1:3]) == (60, 80)
