@@ -12,7 +12,7 @@ import torch
 from mjlab.utils.lab_api.math import sample_uniform
 
 from disagg.tasks.grasp.cameras import DepthNoiseCfg, corrupt_depth, metres_to_millimetres
-from disagg.tasks.grasp.robot import FINGERTIP_BODIES, HAND_JOINTS, PALM_BODY
+from disagg.tasks.grasp.robot import FINGERTIP_SITES, HAND_JOINTS, PALM_BODY
 
 
 def _robot(env):
@@ -26,18 +26,22 @@ def _object(env):
 _HAND_IDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _hand_ids(env) -> torch.Tensor:
-  """Palm then fingertip body indices of the robot, resolved once per env."""
+def _hand_ids(env) -> tuple[torch.Tensor, torch.Tensor]:
+  """The robot's palm body index [1] and fingertip-end site indices [4], resolved once per env."""
   ids = _HAND_IDS.get(env)
   if ids is None:
-    found, _ = _robot(env).find_bodies((PALM_BODY, *FINGERTIP_BODIES), preserve_order=True)
-    ids = _HAND_IDS[env] = torch.tensor(found, device=env.device, dtype=torch.long)
+    palm, _ = _robot(env).find_bodies(PALM_BODY)
+    tips, _ = _robot(env).find_sites(FINGERTIP_SITES, preserve_order=True)
+    ids = _HAND_IDS[env] = (torch.tensor(palm, device=env.device, dtype=torch.long),
+                            torch.tensor(tips, device=env.device, dtype=torch.long))
   return ids
 
 
 def hand_points(env) -> torch.Tensor:
-  """[N, 5, 3] palm then fingertip positions, env frame."""
-  pos = _robot(env).data.body_link_pos_w[:, _hand_ids(env)]
+  """[N, 5, 3] palm then fingertip positions (the far ends of the tip capsules), env frame."""
+  palm, tips = _hand_ids(env)
+  data = _robot(env).data
+  pos = torch.cat([data.body_link_pos_w[:, palm], data.site_pos_w[:, tips]], dim=1)  # [N, 5, 3] float32
   return pos - env.scene.env_origins.unsqueeze(1)
 
 
