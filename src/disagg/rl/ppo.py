@@ -86,8 +86,8 @@ class PPO:
     self.value_norm = RunningNorm(()).to(device) if cfg.normalize_value else None
     # (actor, critic) parameters, whose gradient norms `clip_grad_per_network` clips separately
     critic = {id(p) for m in (policy.critic_core, policy.critic_mlp, policy.value) for p in m.parameters()}
-    self.param_groups = ([p for p in policy.parameters() if id(p) not in critic],
-                         [p for p in policy.parameters() if id(p) in critic])
+    self.clip_groups = ([p for p in policy.parameters() if id(p) not in critic],
+                        [p for p in policy.parameters() if id(p) in critic])
 
   # Values: the critic learns normalized values; storage and GAE use denormalized ones.
   def denormalize(self, value: torch.Tensor) -> torch.Tensor:
@@ -179,7 +179,7 @@ class PPO:
         loss.backward()
         if self.collective is not None:
           self.collective.average_gradients(self.policy.parameters())
-        for params in (self.param_groups if cfg.clip_grad_per_network else (list(self.policy.parameters()),)):
+        for params in (self.clip_groups if cfg.clip_grad_per_network else (list(self.policy.parameters()),)):
           nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
         self.optimizer.step()
         clip_fraction = ((ratio - 1).abs() > cfg.clip).float().mean()
