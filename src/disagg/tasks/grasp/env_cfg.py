@@ -148,6 +148,7 @@ def _observations(task: GraspTaskCfg, sizes: tuple[float, ...], env_offset: int,
   goal = task.table.goal
   ranges = task.randomization.initial if noise else nominal()
   identity = {"num_objects": len(sizes), "env_offset": env_offset}
+  scale = {"sizes": sizes, "env_offset": env_offset}
 
   def uniform(width: float):
     return UniformNoiseCfg(n_min=-width, n_max=width) if width > 0 else None
@@ -165,7 +166,7 @@ def _observations(task: GraspTaskCfg, sizes: tuple[float, ...], env_offset: int,
     "joint_vel": ObservationTermCfg(func=mdp.joint_vel),
     "object_pose_vel": ObservationTermCfg(func=mdp.object_pose_vel),
     "object_onehot": ObservationTermCfg(func=mdp.object_onehot, params=identity),
-    "object_scale": ObservationTermCfg(func=mdp.object_scale, params={"sizes": sizes, "env_offset": env_offset}),
+    "object_scale": ObservationTermCfg(func=mdp.object_scale, params=scale),
     "fingertip_forces": ObservationTermCfg(func=mdp.fingertip_forces, params={"sensor_name": FINGERTIP_SENSOR}),
     "joint_torques": ObservationTermCfg(func=mdp.joint_torques),
   }
@@ -180,7 +181,7 @@ def _observations(task: GraspTaskCfg, sizes: tuple[float, ...], env_offset: int,
     groups["object"] = ObservationGroupCfg({
       "pose": pose,
       "onehot": ObservationTermCfg(func=mdp.object_onehot, params=identity),
-      "scale": ObservationTermCfg(func=mdp.object_scale, params={"sizes": sizes, "env_offset": env_offset}),
+      "scale": ObservationTermCfg(func=mdp.object_scale, params=scale),
     }, enable_corruption=False)
   cam = task.camera
   if task.kind == "depth":
