@@ -248,7 +248,7 @@ class object_disturbance:
     self.force = torch.zeros(n, 3, device=env.device)  # [N, 3] float32, newtons
     self.torque = torch.zeros(n, 3, device=env.device)  # [N, 3] float32, newton-metres
     self.time_left = torch.zeros(n, device=env.device)  # [N] float32, seconds to the next draw
-    self.body_id = _object(env).indexing.body_ids[:1]
+    self.body_id = int(_object(env).indexing.body_ids[0])
 
   def reset(self, env_ids=None) -> None:
     ids = slice(None) if env_ids is None else env_ids
@@ -262,14 +262,15 @@ class object_disturbance:
   def __call__(self, env, env_ids, max_accel: float, radius: float, resample_s: float,
                torsional_radius: float) -> None:
     del env_ids  # a step event acts on every env
-    due = (self.time_left <= 0).nonzero().flatten()
-    if len(due) > 0:
-      mass = env.sim.model.body_mass[due, self.body_id[0]]  # [D] this world's (randomized) object mass
-      magnitude = mass * max_accel * torch.rand(len(due), device=env.device)
-      self.force[due] = magnitude.unsqueeze(-1) * self._direction(len(due))
-      self.torque[due] = (magnitude * torsional_radius).unsqueeze(-1) * self._direction(len(due))
-      self.time_left[due] = resample_s
-    self.time_left -= env.step_dt
+    # Every env draws and the due ones keep it: no data-dependent indexing, so no host sync on a GPU.
+    n = env.num_envs
+    due = (self.time_left <= 0).unsqueeze(-1)  # [N, 1]
+    mass = env.sim.model.body_mass[:, self.body_id]  # [N] this world's (randomized) object mass
+    magnitude = (mass * max_accel * torch.rand(n, device=env.device)).unsqueeze(-1)  # [N, 1]
+    self.force = torch.where(due, magnitude * self._direction(n), self.force)
+    self.torque = torch.where(due, magnitude * torsional_radius * self._direction(n), self.torque)
+    self.time_left = torch.where(due.squeeze(-1), torch.full_like(self.time_left, resample_s),
+                                 self.time_left) - env.step_dt
     near = (_hand_distance(env) <= radius).float().unsqueeze(-1)  # [N, 1]
     _object(env).write_external_wrench_to_sim((self.force * near).unsqueeze(1), (self.torque * near).unsqueeze(1),
                                               body_ids=[0])
