@@ -82,6 +82,7 @@ class ScriptedEnvs(EnvGroup):
   def __init__(self, num_envs: int = 12, num_objects: int = 5) -> None:
     self.spec = EnvSpec(obs=(ObsSpec("proprio", (3,), "float32"),), action_dim=2, num_envs=num_envs,
                         episode_length=7, reward_terms=("reach", "lift"), num_objects=num_objects)
+    self.device = torch.device("cpu")
     self.generator = torch.Generator().manual_seed(0)
     self.t = torch.zeros(num_envs, dtype=torch.long)
     self.ret = torch.zeros(num_envs)

@@ -1,8 +1,9 @@
 """The wire format: one flat, pre-allocated byte buffer per simulator per step in each direction.
 
 The layout comes from the simulator's EnvSpec alone. Sim -> learner ("step"): a header (status, step
-counter, error length), an error text area, then every observation group in its own dtype (depth stays
-uint16), reward, terminated, truncated and the finished-episode statistics, each 8-byte aligned.
+counter, error length, which optional StepBatch fields the task reports), an error text area, then every
+observation group in its own dtype (depth stays uint16), reward, terminated, truncated and the
+finished-episode statistics, each 8-byte aligned.
 Learner -> sim ("action"): a header (command, step counter) and the actions. `views` gives tensors that
 alias the buffer, so unpacking copies nothing.
 
@@ -28,6 +29,8 @@ STATUS_OK, STATUS_ERROR = 0, 1
 COMMAND_STEP, COMMAND_STOP = 0, 1
 OPTIONAL_FIELDS = {"success": False, "episode_time_to_success": -1.0, "object_index": 0}
 """StepBatch fields a task may leave None, and what the message holds then."""
+PRESENT_WORD = 3
+"""Step-header word holding a bit per optional field (in OPTIONAL_FIELDS order) that the task reports."""
 
 
 @dataclass(frozen=True)
@@ -54,8 +57,9 @@ class Layout:
       offset += -(-f.nbytes // ALIGN) * ALIGN
     self.nbytes = offset
 
-  def buffer(self, device) -> torch.Tensor:
-    return torch.zeros(self.nbytes, dtype=torch.uint8, device=device)
+  def buffer(self, device, pin_memory: bool = False) -> torch.Tensor:
+    """`pin_memory`: page-locked host memory, for a CPU buffer copied to or from a GPU every step."""
+    return torch.zeros(self.nbytes, dtype=torch.uint8, device=device, pin_memory=pin_memory)
 
   def views(self, buffer: torch.Tensor) -> dict[str, torch.Tensor]:
     """Tensors aliasing `buffer`, one per field."""
@@ -82,9 +86,27 @@ def action_layout(spec: EnvSpec) -> Layout:
   return Layout([("header", (2,), torch.int64), ("actions", (spec.num_envs, spec.action_dim), torch.float32)])
 
 
+def pin_for(comm_device, device) -> bool:
+  """Whether message buffers should be page-locked: the transport writes host memory (gloo) that a GPU
+  reads or fills every step. Guarded, so CPU-only runs and builds never ask for pinned memory."""
+  return torch.device(comm_device).type == "cpu" and torch.device(device).type == "cuda" and torch.cuda.is_available()
+
+
+def write_header(header: torch.Tensor, *words: int) -> None:
+  """Set a header's words from Python ints: fills, not a copy from a new host tensor, which is a
+  pageable host-to-device copy (and a wait) per message when the buffer is on a GPU."""
+  for i, word in enumerate(words):
+    header[i].fill_(word)
+
+
+def present_fields(batch: StepBatch) -> int:
+  """The header bits of the optional fields `batch` reports."""
+  return sum(1 << i for i, name in enumerate(OPTIONAL_FIELDS) if getattr(batch, name) is not None)
+
+
 def pack_step(views: dict[str, torch.Tensor], spec: EnvSpec, batch: StepBatch, step: int) -> None:
   """Copy a StepBatch into a step message's views (status OK)."""
-  views["header"].copy_(torch.tensor([STATUS_OK, step, 0, 0]))
+  write_header(views["header"], STATUS_OK, step, 0, present_fields(batch))
   for o in spec.obs:
     bits(views[f"obs/{o.name}"]).copy_(bits(batch.obs[o.name]))
   for name in ("reward", "terminated", "truncated", "episode_return", "episode_length", "episode_success"):
@@ -135,11 +157,12 @@ def unpack_step(views: dict[str, torch.Tensor], spec: EnvSpec) -> StepBatch:
 class Ring:
   """`slots` x `blocks` step messages of one layout in one buffer, with per-field views over all of them."""
 
-  def __init__(self, layout: Layout, blocks: int, slots: int, device) -> None:
+  def __init__(self, layout: Layout, blocks: int, slots: int, device, pin_memory: bool = False) -> None:
     if slots < 1 or blocks < 1:
       raise ValueError(f"a ring of {slots} slots x {blocks} blocks: both must be >= 1")
     self.layout, self.blocks, self.slots = layout, blocks, slots
-    self.buffer = torch.zeros(slots, blocks, layout.nbytes, dtype=torch.uint8, device=device)
+    self.buffer = torch.zeros(slots, blocks, layout.nbytes, dtype=torch.uint8, device=device,
+                              pin_memory=pin_memory)
 
   def message(self, slot: int, block: int) -> torch.Tensor:
     """The contiguous bytes of one message (what a receive fills)."""
