@@ -196,18 +196,180 @@ def test_mismatched_simulator_spec_is_refused_at_the_handshake(tmp_path, case, n
   assert all("refused" in out for out in outs), outs
 
 
-def test_ctrl_c_stops_every_rank_and_saves(tmp_path):
+def _wait_for_iteration(log_dir: Path, seconds: float = 240) -> None:
+  """Until the first iteration's checkpoint exists (runs pass --learner.save-interval 1)."""
+  deadline = time.time() + seconds
+  while not (log_dir / "model_1.pt").exists() and time.time() < deadline:
+    time.sleep(0.5)
+  assert (log_dir / "model_1.pt").exists(), "the learner never finished an iteration"
+
+
+def _children(pid: int) -> list[int]:
+  return [int(c) for task in Path(f"/proc/{pid}/task").iterdir() for c in (task / "children").read_text().split()]
+
+
+def _pgid(pid: int) -> int:
+  return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[2])
+
+
+def _rank_of(pid: int) -> int:
+  env = dict(kv.split("=", 1) for kv in Path(f"/proc/{pid}/environ").read_text().split("\0") if "=" in kv)
+  return int(env["RANK"])
+
+
+def test_ctrl_c_in_a_terminal_stops_every_rank_and_saves(tmp_path):
+  """Ctrl-C reaches the terminal's whole process group: the ranks are out of it (their own groups), so
+  each gets the launcher's one signal and no second one lands in the checkpoint write."""
   log_dir = tmp_path / "run"
   proc = subprocess.Popen([sys.executable, "-m", "disagg.cli", "train", *TOY, "--sims", "2", "--num-envs", "4",
-                           "--iterations", "100000", "--log-dir", str(log_dir)],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                           "--iterations", "100000", "--learner.save-interval", "1", "--log-dir", str(log_dir)],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
   try:
-    _wait_for_events(log_dir)
-    time.sleep(2.0)
-    proc.send_signal(signal.SIGINT)
+    _wait_for_iteration(log_dir)
+    assert all(_pgid(c) != _pgid(proc.pid) for c in _children(proc.pid)), "ranks must not share the terminal's group"
+    os.killpg(proc.pid, signal.SIGINT)  # what the terminal does
     _, err = proc.communicate(timeout=90)
   finally:
     if proc.poll() is None:
-      proc.kill()
+      os.killpg(proc.pid, signal.SIGKILL)
   assert proc.returncode == 130, err[-2000:]
+  assert "interrupted: saved" in err and "ranks exited non-zero" not in err, err[-2000:]
   assert torch.load(log_dir / "last.pt", weights_only=False)["iteration"] >= 1
+
+
+def test_hung_simulator_ends_the_run_within_the_timeout_and_every_learner_checkpoints(tmp_path):
+  """2 learners x 1 sim; the sim of learner 2 stops answering (SIGSTOP: no connection error, only
+  silence). Learner 2 names it after --step-timeout; learner 0 is not left in the all-reduce: both
+  checkpoint (last.pt, last_rank2.pt) and exit."""
+  from disagg.runtime.launch import free_port
+
+  log_dir = tmp_path / "run"
+  args = [*TOY, "--sims", "1", "--learners", "2", "--num-envs", "4", "--iterations", "100000", "--step-timeout", "4",
+          "--learner.save-interval", "1", "--log-dir", str(log_dir)]
+  procs = _ranks(args, 4, free_port())
+  try:
+    _wait_for_iteration(log_dir)  # past the first step, which has the start timeout
+    procs[3].send_signal(signal.SIGSTOP)
+    start = time.time()
+    errs = {r: procs[r].communicate(timeout=90)[1] for r in (0, 2)}
+    assert time.time() - start < 45, "the learners should stop within the step timeout (and an iteration)"
+    assert all(procs[r].returncode == 3 for r in (0, 2)), errs
+    assert "sim rank 3: no step message within 4 s" in errs[2], errs[2][-2000:]
+    assert "learner ranks 0, 2" in errs[0], errs[0][-2000:]
+    procs[1].communicate(timeout=60)
+    assert procs[1].returncode == 0, "the healthy sim is stopped by its learner"
+  finally:
+    for p in procs:
+      if p.poll() is None:
+        p.kill()
+  for name in ("last.pt", "last_rank2.pt"):
+    assert torch.load(log_dir / name, weights_only=False)["iteration"] >= 1, name
+
+
+def test_sigterm_to_a_torchrun_worker_checkpoints(tmp_path):
+  """torchrun's agent stops a run by SIGTERM to every worker; the learner handles it as Ctrl-C."""
+  from disagg.runtime.launch import free_port
+
+  log_dir = tmp_path / "run"
+  agent = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                            str(free_port()), "-m", "disagg.train", *TOY, "--sims", "1", "--num-envs", "4",
+                            "--iterations", "100000", "--learner.save-interval", "1", "--log-dir", str(log_dir)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  try:
+    _wait_for_iteration(log_dir)
+    learner = next(c for c in _children(agent.pid) if _rank_of(c) == 0)
+    os.kill(learner, signal.SIGTERM)
+    _, err = agent.communicate(timeout=90)
+  finally:
+    if agent.poll() is None:
+      agent.kill()
+  assert "interrupted: saved" in err, err[-3000:]
+  assert torch.load(log_dir / "last.pt", weights_only=False)["iteration"] >= 1
+
+
+def test_a_second_stop_signal_waits_for_the_checkpoint():
+  from disagg.rl.faults import Interrupted, StopSignals
+
+  signals = StopSignals().install()
+  try:
+    with pytest.raises(Interrupted) as first:
+      os.kill(os.getpid(), signal.SIGTERM)
+      time.sleep(5.0)
+    assert first.value.exit_code == 143
+    with signals.held(raise_after=False):  # the checkpoint write of a stopping run
+      os.kill(os.getpid(), signal.SIGINT)
+      time.sleep(0.2)
+      written = True
+    assert written
+  finally:
+    signals.restore()
+  signals = StopSignals().install()
+  try:
+    with pytest.raises(Interrupted):
+      with signals.held():  # a periodic checkpoint: finished first, then the signal
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)
+        written = "again"
+    assert written == "again"
+  finally:
+    signals.restore()
+
+
+FAULTY_SIM = textwrap.dedent("""
+  import os, datetime, torch, torch.distributed as dist
+  from disagg.envs.spec import EnvGroup, EnvSpec, ObsSpec, StepBatch
+  from disagg.runtime import sim_worker, wire
+  from disagg.runtime.remote import RemoteEnvs, SimulatorError
+  rank, case = int(os.environ["RANK"]), os.environ["CASE"]
+  dist.init_process_group("gloo", rank=rank, world_size=2, timeout=datetime.timedelta(seconds=60))
+  N = 3
+
+  class Env(EnvGroup):
+    spec = EnvSpec(obs=(ObsSpec("proprio", (2,), "float32"),), action_dim=1, num_envs=N, episode_length=10)
+    device = torch.device("cpu")
+    def reset(self):
+      if case == "reset":
+        raise RuntimeError("the reset broke")
+      return {"proprio": torch.zeros(N, 2)}
+    def step(self, actions):
+      z = torch.zeros(N, dtype=torch.bool)
+      return StepBatch(obs={"proprio": torch.zeros(N, 2)}, reward=torch.zeros(N), terminated=z, truncated=z,
+                       episode_return=torch.zeros(N), episode_length=torch.zeros(N, dtype=torch.int64),
+                       episode_success=z, reward_terms={})
+
+  if case == "counter":  # a sim whose messages run one step ahead, as if one had been lost
+    pack = wire.pack_step
+    wire.pack_step = lambda views, spec, batch, step: pack(views, spec, batch, step + 1)
+  try:
+    if rank == 0:
+      envs = RemoteEnvs((1,), "cpu", "cpu", 10.0)
+      envs.step(torch.zeros(N, 1))
+      print("stepped")
+    else:
+      sim_worker.run_sim([Env()], 0, "cpu")
+  except SimulatorError as err:
+    print("learner:", err)
+  except Exception as err:
+    print("sim:", type(err).__name__)
+""")
+
+
+@pytest.mark.parametrize("case, named", [
+  ("reset", "sim rank 1 failed: RuntimeError: the reset broke"),
+  ("counter", "sim rank 1: sent step 2 of phase 0, expected 1 (a message was lost or repeated)"),
+])
+def test_simulator_faults_reach_the_learner_naming_the_rank(tmp_path, case, named):
+  from disagg.runtime.launch import free_port
+
+  script = tmp_path / "faulty_sim.py"
+  script.write_text(FAULTY_SIM)
+  env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()), "CASE": case}
+  procs = [subprocess.Popen([sys.executable, str(script)], env={**env, "RANK": str(r)}, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True) for r in range(2)]
+  try:
+    outs = [p.communicate(timeout=120) for p in procs]
+  finally:
+    for p in procs:
+      if p.poll() is None:
+        p.kill()
+  assert f"learner: {named}" in outs[0][0], outs[0]

@@ -73,8 +73,8 @@ def main(argv: list[str] | None = None) -> int:
   except ValueError as err:
     print(f"disagg {argv[0]}: {err}", file=sys.stderr)
     return 2
-  except KeyboardInterrupt:
-    return 130
+  except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM during training (faults.Interrupted: 128 + signal)
+    return getattr(err, "exit_code", 130)
 
 
 if __name__ == "__main__":

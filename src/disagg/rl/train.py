@@ -13,6 +13,7 @@ from disagg.config import TrainCfg
 from disagg.envs.factory import make_env_group
 from disagg.envs.spec import EnvGroupError
 from disagg.eval.play import resolve_device
+from disagg.rl.faults import PeerFault, StopSignals
 from disagg.rl.learner import Learner
 from disagg.rl.models import ModelCfg, Policy
 from disagg.rl.rollout_stats import object_table_markdown
@@ -41,6 +42,25 @@ def _log_object_table(learner: Learner, writer: SummaryWriter | None) -> None:
     writer.add_histogram("success/per_object_rate", torch.tensor(rates), step)
 
 
+def _stop_save(learner: Learner, log_dir: Path, is_main: bool, rank: int) -> Path:
+  """The checkpoint of a run that stops early: the main learner's as usual, every other learner's in its
+  own file (last_rank<r>.pt), so that none is lost and none overwrites another."""
+  if is_main:
+    return _save(learner, log_dir)
+  log_dir.mkdir(parents=True, exist_ok=True)
+  path = log_dir / f"last_rank{rank}.pt"
+  learner.save(path)
+  return path
+
+
+def _close(envs) -> None:
+  """Stop the env group (remote sims exit cleanly); after a fault it may fail, which changes nothing."""
+  try:
+    envs.close()
+  except Exception as err:
+    print(f"[disagg] closing the envs failed: {type(err).__name__}: {err}", file=sys.stderr)
+
+
 class TrainingFault(RuntimeError):
   """Training stopped because its env group failed; a checkpoint was written first."""
 
@@ -60,8 +80,9 @@ def check_train_cfg(cfg: TrainCfg):
 
 
 def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=None, env_offset: int = 0,
-              total_envs: int | None = None, is_main: bool = True) -> Learner:
-  """Train on `envs` (default: a local env group for the task); only the main learner logs and saves."""
+              total_envs: int | None = None, is_main: bool = True, rank: int = 0) -> Learner:
+  """Train on `envs` (default: a local env group for the task); only the main learner logs and saves,
+  except that on a fault or a stop signal every learner saves (`rank` names the others' files)."""
   task_cfg = check_train_cfg(cfg)
   device = device or resolve_device(cfg.device)
   if envs is None:
@@ -78,12 +99,14 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
     writer = SummaryWriter(log_dir=str(log_dir))
   bar = tqdm(total=cfg.iterations, initial=learner.iteration, desc=f"train {cfg.task}", unit="it",
              dynamic_ncols=True, disable=not is_main)
+  signals = StopSignals().install()  # SIGTERM (torchrun, schedulers) stops like Ctrl-C
   try:
     while learner.iteration < cfg.iterations:
       try:
         stats = learner.iterate(cfg.iterations)
-      except EnvGroupError as err:
-        path = _save(learner, log_dir) if is_main else None
+      except (EnvGroupError, PeerFault) as err:
+        with signals.held(raise_after=False):
+          path = _stop_save(learner, log_dir, is_main, rank)
         raise TrainingFault(f"{err}; saved {path} (resume with --resume {log_dir / LAST})") from err
       if writer is not None:
         for key, value in stats.items():
@@ -97,20 +120,23 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
                        "return": f"{stats['episode/return']:.2f}" if ended else "-",
                        "success": f"{stats['episode/success']:.2f}" if ended else "-"})
       if is_main and learner.iteration % cfg.learner.save_interval == 0:
-        _save(learner, log_dir)
-  except KeyboardInterrupt:
+        with signals.held():
+          _save(learner, log_dir)
     if is_main:
-      path = _save(learner, log_dir)
-      print(f"\n[disagg] interrupted: saved {path}; continue with --resume {log_dir / LAST}", file=sys.stderr)
+      with signals.held():
+        path = _save(learner, log_dir)
+      print(f"[disagg] {learner.iteration} iterations; checkpoint {path}")
+  except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (faults.Interrupted)
+    with signals.held(raise_after=False):
+      path = _stop_save(learner, log_dir, is_main, rank)
+    print(f"\n[disagg] interrupted: saved {path}; continue with --resume {log_dir / LAST}", file=sys.stderr)
     raise
   finally:
     bar.close()
     if writer is not None:
       writer.close()
-  if is_main:
-    path = _save(learner, log_dir)
-    print(f"[disagg] {learner.iteration} iterations; checkpoint {path}")
-  envs.close()
+    _close(envs)
+    signals.restore()
   return learner
 
 

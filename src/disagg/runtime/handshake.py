@@ -8,6 +8,7 @@ simulator is told, so none waits for a run that will not start.
 from __future__ import annotations
 
 import json
+from datetime import timedelta
 
 import torch
 import torch.distributed as dist
@@ -24,13 +25,24 @@ def _send_bytes(data: bytes, dst: int, device) -> None:
     dist.send(torch.frombuffer(bytearray(data), dtype=torch.uint8).to(device), dst)
 
 
-def _recv_bytes(src: int, device) -> bytes:
+def _recv_bytes(src: int, device, timeout: float | None = None) -> bytes:
+  """The next message from `src`; within `timeout` seconds if given, else HandshakeError naming it."""
+  wait = timedelta(seconds=timeout) if timeout is not None else None
+
+  def recv(buf: torch.Tensor) -> None:
+    try:
+      work = dist.irecv(buf, src)
+      work.wait() if wait is None else work.wait(timeout=wait)
+    except RuntimeError as err:
+      raise HandshakeError(f"sim rank {src}: no spec at the handshake within {timeout:g} s (it failed at start-up "
+                           f"or hangs): {str(err).splitlines()[0][:300]}") from err
+
   size = torch.zeros(1, dtype=torch.int64, device=device)
-  dist.recv(size, src)
+  recv(size)
   if size.item() == 0:
     return b""
   data = torch.zeros(int(size.item()), dtype=torch.uint8, device=device)
-  dist.recv(data, src)
+  recv(data)
   return bytes(data.cpu().tolist())
 
 
@@ -57,10 +69,11 @@ def sim_handshake(spec: EnvSpec, learner_rank: int, device, phases: int = 1) -> 
     raise HandshakeError(verdict)
 
 
-def learner_handshake(sim_ranks: tuple[int, ...], device, phases: int = 1) -> list[EnvSpec]:
-  """Receive every sim's spec, check them against the first (and the same env count and pipeline phases,
-  so that every message has one layout), answer all; raise on a mismatch."""
-  sent = [json.loads(_recv_bytes(r, device)) for r in sim_ranks]
+def learner_handshake(sim_ranks: tuple[int, ...], device, phases: int = 1, timeout: float | None = None) -> list[EnvSpec]:
+  """Receive every sim's spec (each within `timeout` seconds, if given: a sim builds its envs first),
+  check them against the first (and the same env count and pipeline phases, so that every message has one
+  layout), answer all; raise on a mismatch."""
+  sent = [json.loads(_recv_bytes(r, device, timeout)) for r in sim_ranks]
   specs = [EnvSpec.from_dict(d) for d in sent]
   problems = []
   for rank, d, spec in zip(sim_ranks, sent, specs):

@@ -4,12 +4,9 @@ Envs are laid out as blocks, one per (sim, pipeline phase): block `s * phases + 
 steps in phase p. Each step of a phase sends one action message to every sim and receives one step
 message from every sim, all concurrently, into a `wire.Ring` whose observation fields are the learner's
 storage (see `observation_slots`): a received step is unpacked as views, never copied. A sim that reports
-an error, dies, or sends nothing within the step timeout raises `SimulatorError` naming its rank, so the
-learner can checkpoint and exit instead of hanging.
-
-Per phase step the host touches the messages once: one status check over all the phase's sims (host
-memory under gloo: no device wait). Headers are written with fills, actions with one copy for all sims;
-buffers the transport writes in host memory for a GPU learner are pinned.
+an error, dies, sends nothing within the step timeout (the start timeout for the handshake, the reset
+and the first step), or a step other than the one expected, raises `SimulatorError` naming its rank, so
+the learner can checkpoint and exit instead of hanging.
 """
 
 from __future__ import annotations
@@ -21,6 +18,7 @@ import torch.distributed as dist
 
 from disagg.envs.spec import EnvGroup, EnvGroupError, EnvSpec, StepBatch, same_device
 from disagg.runtime import wire
+from disagg.runtime.collective import abort_nccl
 from disagg.runtime.handshake import learner_handshake
 
 _SMALL_FIELDS = ("reward", "terminated", "truncated", "episode_return", "episode_length", "episode_success")
@@ -31,20 +29,19 @@ class SimulatorError(EnvGroupError):
 
 
 class RemoteEnvs(EnvGroup):
-  def __init__(self, sim_ranks: tuple[int, ...], device, comm_device, step_timeout: float, phases: int = 1) -> None:
+  def __init__(self, sim_ranks: tuple[int, ...], device, comm_device, step_timeout: float, phases: int = 1,
+               start_timeout: float | None = None) -> None:
     self.sim_ranks, self.device, self.phases = tuple(sim_ranks), torch.device(device), phases
     self.comm_device = torch.device(comm_device)
-    self.timeout = timedelta(seconds=step_timeout)
-    self.sim_specs = learner_handshake(self.sim_ranks, self.comm_device, phases)
+    self.step_timeout = timedelta(seconds=step_timeout)
+    self.timeout = timedelta(seconds=start_timeout or step_timeout)  # until every phase's first step is in
+    self._starting = set(range(phases))  # the phases whose first step is still to come
+    self.sim_specs = learner_handshake(self.sim_ranks, self.comm_device, phases, self.timeout.total_seconds())
     first = self.sim_specs[0]  # the handshake made every sim's spec (per phase) the same
     self.spec = EnvSpec(obs=first.obs, action_dim=first.action_dim, num_envs=first.num_envs * self.blocks,
-                        episode_length=first.episode_length, reward_terms=first.reward_terms,
-                        num_objects=first.num_objects)
-    pin = wire.pin_for(self.comm_device, self.device)
-    self._use_ring(wire.Ring(wire.step_layout(first), self.blocks, 2, self.comm_device, pin_memory=pin))
-    self.actions = wire.Ring(wire.action_layout(first), self.blocks, 1, self.comm_device, pin_memory=pin)
-    self.action_fields = {name: self.actions.field(name)[0] for name in ("header", "actions")}  # [blocks, ...]
-    self.present: tuple[str, ...] | None = None  # the optional StepBatch fields the sims report (first step)
+                        episode_length=first.episode_length, reward_terms=first.reward_terms)
+    self._use_ring(wire.Ring(wire.step_layout(first), self.blocks, 2, self.comm_device))
+    self.actions = wire.Ring(wire.action_layout(first), self.blocks, 1, self.comm_device)
     self.steps = [0] * phases  # steps sent to each phase
     self._sends: list[list] = [[] for _ in range(phases)]
     self._recvs: list[list] = [[] for _ in range(phases)]
@@ -101,6 +98,7 @@ class RemoteEnvs(EnvGroup):
         try:
           work.wait(timeout=self.timeout)
         except RuntimeError as err:
+          abort_nccl()
           raise self._fault(rank, what, err) from err
     finally:
       works.clear()
@@ -110,19 +108,15 @@ class RemoteEnvs(EnvGroup):
                           for b in self._blocks_of(phase)]
 
   def _check_errors(self, phase: int, slot: int) -> None:
-    """One read of the phase's status words (not one per sim); the failed sims' texts only on failure."""
-    headers = self.fields["header"][slot, phase::self.phases]  # [sims, 4] int64
-    if not bool((headers[:, 0] != wire.STATUS_OK).any()):
-      return
+    expected = self.steps[phase]
     for b in self._blocks_of(phase):
       error = wire.read_error({"header": self.fields["header"][slot, b], "error": self.fields["error"][slot, b]})
       if error is not None:
         raise SimulatorError(f"sim rank {self._rank_of(b)} failed: {error}")
-
-  def _read_present(self, phase: int, slot: int) -> tuple[str, ...]:
-    """The optional fields the sims report, from a step header (read once: a task reports the same every step)."""
-    bits = int(self.fields["header"][slot, phase, wire.PRESENT_WORD])
-    return tuple(name for i, name in enumerate(wire.OPTIONAL_FIELDS) if bits >> i & 1)
+      step = int(self.fields["header"][slot, b, 1])
+      if step != expected:
+        raise SimulatorError(f"sim rank {self._rank_of(b)}: sent step {step} of phase {phase}, expected {expected} "
+                             f"(a message was lost or repeated)")
 
   def _batch(self, phase: int, slot: int) -> StepBatch:
     """The phase's step as views of the ring slot: observations [sims, block_envs, ...]; the small
@@ -134,10 +128,9 @@ class RemoteEnvs(EnvGroup):
 
     obs = {o.name: self.fields[f"obs/{o.name}"][slot, blocks].to(self.device) for o in self.spec.obs}
     terms = self.fields["reward_terms"][slot, blocks]  # [sims, terms, envs]
-    optional = {name: flat(name) if name in self.present else None for name in wire.OPTIONAL_FIELDS}
     return StepBatch(obs=obs, **{name: flat(name) for name in _SMALL_FIELDS},
                      reward_terms={t: terms[:, i].reshape(-1).to(self.device)
-                                   for i, t in enumerate(self.spec.reward_terms)}, **optional)
+                                   for i, t in enumerate(self.spec.reward_terms)})
 
   def reset(self) -> dict[str, torch.Tensor]:
     """Observations after reset, [blocks, block_envs, ...] (views of slot 0: only before the first step)."""
@@ -150,11 +143,11 @@ class RemoteEnvs(EnvGroup):
     if self._sends[phase] or self._recvs[phase]:
       raise RuntimeError(f"phase {phase}: send called twice without a receive in between")
     self.steps[phase] += 1
-    header = self.action_fields["header"][phase::self.phases]  # [sims, 2] int64
-    wire.write_header(header.t(), wire.COMMAND_STEP, self.steps[phase])
-    dst = self.action_fields["actions"][phase::self.phases]  # [sims, block_envs, A]
-    dst.copy_(actions.reshape(dst.shape))
-    for b in self._blocks_of(phase):
+    n = self.spec.num_envs // self.blocks
+    for i, b in enumerate(self._blocks_of(phase)):
+      views = self.actions.views(0, b)
+      views["header"].copy_(torch.tensor([wire.COMMAND_STEP, self.steps[phase]]))
+      views["actions"].copy_(actions[i * n:(i + 1) * n])
       self._sends[phase].append(self._post(dist.isend, self.actions.message(0, b), self._rank_of(b),
                                            "acceptance of its actions"))
     self._post_receive(phase, self._slot(self.steps[phase]))
@@ -169,8 +162,9 @@ class RemoteEnvs(EnvGroup):
       self._check_errors(phase, slot)
     finally:
       self._wait(self._sends[phase], "acceptance of its actions")
-    if self.present is None:
-      self.present = self._read_present(phase, slot)
+    self._starting.discard(phase)
+    if not self._starting:
+      self.timeout = self.step_timeout  # every phase is past its first step (compile, graph capture)
     return self._batch(phase, slot)
 
   def step(self, actions: torch.Tensor) -> StepBatch:
@@ -184,7 +178,8 @@ class RemoteEnvs(EnvGroup):
     """Tell every sim to stop (best effort: a dead sim cannot listen)."""
     stop = max(self.steps) + 1
     for b in self._blocks_of(0):
-      wire.write_header(self.action_fields["header"][b], wire.COMMAND_STOP, stop)
+      views = self.actions.views(0, b)
+      views["header"].copy_(torch.tensor([wire.COMMAND_STOP, stop]))
       try:
         dist.isend(self.actions.message(0, b), dst=self._rank_of(b)).wait(timeout=self.timeout)
       except RuntimeError:

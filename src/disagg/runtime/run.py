@@ -1,15 +1,52 @@
-"""One rank of a distributed run: read rank and world size (torchrun or `disagg train`), take a role, run it."""
+"""One rank of a distributed run: read rank and world size (torchrun or `disagg train`), take a role and a
+device, run it.
+
+Devices: the node's GPU comes from the rank's place on its node (LOCAL_RANK under torchrun), and every
+CUDA rank makes its GPU the current one. NCCL runs abort their collectives (TORCH_NCCL_ASYNC_ERROR_HANDLING)
+when one outlives the process group's timeout, the watchdog that ends a rank whose peer hangs where no
+shorter timeout of ours applies (a sim waiting for its learner); the learners' own waits use
+--step-timeout and --start-timeout.
+"""
 
 from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Mapping
 from datetime import timedelta
 
 import torch
 import torch.distributed as dist
 
-from disagg.runtime.topology import all_devices, backend, placement
+from disagg.runtime.topology import Placement, backend, layout
+
+NCCL_ERROR_HANDLING = "TORCH_NCCL_ASYNC_ERROR_HANDLING"
+"""Set (unless the user did) so that NCCL's watchdog tears a rank down when an operation hangs."""
+NCCL_ERROR_HANDLING_DEFAULT = "1"
+"""1: abort the communicators, then end the process."""
+
+
+def node_ranks(env: Mapping[str, str]) -> tuple[int, int, int]:
+  """RANK, WORLD_SIZE and the ranks per node (LOCAL_WORLD_SIZE; default: one node), checked against
+  LOCAL_RANK: ranks must be numbered node by node, every node running as many (torchrun does)."""
+  rank, world = int(env["RANK"]), int(env["WORLD_SIZE"])
+  per_node = int(env.get("LOCAL_WORLD_SIZE", world))
+  local = int(env.get("LOCAL_RANK", rank % per_node))
+  if per_node < 1 or rank % per_node != local:
+    raise ValueError(f"LOCAL_RANK {local} of RANK {rank} with LOCAL_WORLD_SIZE {per_node}: ranks must be numbered "
+                     f"node by node with the same number per node (torchrun --nproc-per-node)")
+  return rank, world, per_node
+
+
+def plan(cfg, env: Mapping[str, str], num_gpus: int) -> tuple[Placement, str]:
+  """This rank's placement and the run's backend, from `cfg` (a TrainCfg), the environment and the GPUs
+  this node has; a layout that cannot run is refused (ValueError) before any rank starts."""
+  rank, world, per_node = node_ranks(env)
+  ranks = layout(cfg.topology, num_gpus, cfg.device, per_node)
+  if world != len(ranks):
+    raise ValueError(f"world size {world}: --sims {cfg.topology.sims} --learners {cfg.topology.learners} needs "
+                     f"{len(ranks)} ranks")
+  return ranks[rank], backend(cfg.topology, ranks, per_node)
 
 
 def run_rank(cfg) -> int:
@@ -20,14 +57,18 @@ def run_rank(cfg) -> int:
   from disagg.runtime.remote import RemoteEnvs
   from disagg.runtime.sim_worker import run_sim
 
-  rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
   topo = cfg.topology
-  num_gpus = torch.cuda.device_count()
-  here = placement(rank, world, topo, num_gpus)
+  here, kind = plan(cfg, os.environ, torch.cuda.device_count())
+  rank, world = here.rank, topo.world_size
   task_cfg = check_train_cfg(cfg)
-  kind = backend(all_devices(topo, num_gpus))
+  if here.device.startswith("cuda"):
+    torch.cuda.set_device(here.device)
   comm_device = here.device if kind == "nccl" else "cpu"
-  dist.init_process_group(kind, rank=rank, world_size=world, timeout=timedelta(seconds=topo.idle_timeout))
+  if kind == "nccl":
+    os.environ.setdefault(NCCL_ERROR_HANDLING, NCCL_ERROR_HANDLING_DEFAULT)
+  # The default group's timeout is the watchdog of the sims' waits (the PPO update runs in between).
+  dist.init_process_group(kind, rank=rank, world_size=world, timeout=timedelta(seconds=topo.idle_timeout),
+                          device_id=torch.device(here.device) if kind == "nccl" else None)
   learner_group = None
   if topo.sims > 0 and topo.learners > 1:
     learner_group = dist.new_group(list(here.learner_ranks))  # every rank must take part in creating it
@@ -42,16 +83,19 @@ def run_rank(cfg) -> int:
       return 0
     per_learner = n * topo.sims if topo.sims > 0 else n
     if here.role == "learner":
-      envs = RemoteEnvs(here.sim_ranks, here.device, comm_device, topo.step_timeout, phases=topo.pipeline)
+      envs = RemoteEnvs(here.sim_ranks, here.device, comm_device, topo.step_timeout, phases=topo.pipeline,
+                        start_timeout=topo.start_timeout)
     else:
       envs = make_env_group(cfg.task, n, here.device, cfg.seed, task_cfg=task_cfg, env_offset=here.learner_index * n)
-    collective = Collective(learner_group, comm_device) if topo.learners > 1 else None
+    collective = None
+    if topo.learners > 1:
+      collective = Collective(learner_group, comm_device, here.learner_ranks, topo.step_timeout, topo.start_timeout)
     run_train(cfg, envs=envs, device=here.device, collective=collective,
               env_offset=here.learner_index * per_learner, total_envs=topo.learners * per_learner,
-              is_main=here.learner_index == 0)
+              is_main=here.learner_index == 0, rank=rank)
     return 0
-  except KeyboardInterrupt:
-    return 130
+  except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM as faults.Interrupted
+    return getattr(err, "exit_code", 130)
   except Exception as err:
     print(f"[disagg] rank {rank} ({here.role}): {type(err).__name__}: {err}", file=sys.stderr)
     return 3

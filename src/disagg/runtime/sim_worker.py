@@ -6,11 +6,9 @@
 With `--pipeline 2` the sim holds its envs as two groups and runs that loop over them in turn, so the
 learner's inference on one half overlaps the stepping of the other.
 
-An exception inside the env is sent to the learner as an error message (so it can name it) before this
-rank exits non-zero; a learner that disappears makes the receive fail instead of hanging.
-
-Per message the host reads one word, the command (it must know whether to step before stepping); headers
-are written with fills, and buffers the transport keeps in host memory for a GPU env are pinned.
+An exception inside the env (its reset or a step) is sent to the learner as an error message (so it can
+name it) before this rank exits non-zero; a learner that disappears makes the receive fail instead of
+hanging. Every step message carries the step counter of the actions it answers, which the learner checks.
 """
 
 from __future__ import annotations
@@ -24,6 +22,12 @@ from disagg.runtime import wire
 from disagg.runtime.handshake import sim_handshake
 
 
+def _report(out: dict[str, torch.Tensor], buf: torch.Tensor, step: int, err: Exception, learner_rank: int) -> None:
+  """Send `err` in place of the step message the learner waits for."""
+  wire.pack_error(out, step, f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=3)}")
+  dist.send(buf, dst=learner_rank)
+
+
 def run_sim(groups, learner_rank: int, comm_device) -> int:
   """Serve env `groups` (one per pipeline phase, stepped in turn) to the learner until it stops the run;
   returns the number of steps served."""
@@ -32,19 +36,22 @@ def run_sim(groups, learner_rank: int, comm_device) -> int:
   spec = groups[0].spec
   sim_handshake(spec, learner_rank, comm_device, phases=len(groups))
   step_layout, action_layout = wire.step_layout(spec), wire.action_layout(spec)
-  pin = wire.pin_for(comm_device, getattr(groups[0], "device", "cpu"))
-  out_bufs = [step_layout.buffer(comm_device, pin_memory=pin) for _ in groups]
-  in_buf = action_layout.buffer(comm_device, pin_memory=pin)
+  out_bufs = [step_layout.buffer(comm_device) for _ in groups]
+  in_buf = action_layout.buffer(comm_device)
   outs, inp = [step_layout.views(b) for b in out_bufs], action_layout.views(in_buf)
   sends = []
   for envs, out, buf in zip(groups, outs, out_bufs):
-    wire.pack_reset(out, spec, envs.reset())
+    try:
+      wire.pack_reset(out, spec, envs.reset())
+    except Exception as err:
+      _report(out, buf, 0, err, learner_rank)
+      raise
     sends.append(dist.isend(buf, dst=learner_rank))
   steps = 0
   while True:
     for phase, (envs, out, buf) in enumerate(zip(groups, outs, out_bufs)):
       dist.recv(in_buf, src=learner_rank)
-      command = int(inp["header"][0])
+      command, _ = inp["header"].tolist()
       if command == wire.COMMAND_STOP:
         return steps
       sends[phase].wait()  # this phase's last message is out: its buffer may be rewritten
@@ -53,7 +60,6 @@ def run_sim(groups, learner_rank: int, comm_device) -> int:
         batch = envs.step(inp["actions"].to(envs.device))
         wire.pack_step(out, spec, batch, steps)
       except Exception as err:
-        wire.pack_error(out, steps, f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=3)}")
-        dist.send(buf, dst=learner_rank)
+        _report(out, buf, steps, err, learner_rank)
         raise
       sends[phase] = dist.isend(buf, dst=learner_rank)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 Role = Literal["learner", "sim", "colocated"]
+Backend = Literal["auto", "nccl", "gloo"]
 
 
 @dataclass
@@ -23,11 +24,19 @@ class TopologyCfg:
   learners: int = 1
   """Learner ranks; each serves --sims simulator ranks."""
   sim_devices: tuple[str, ...] | None = None
-  """Device of each sim rank, learner-major (default: the last GPU of each group learns, the others simulate)."""
+  """Device of each sim rank (cpu or cuda:<i>, i counted on the rank's node), learner-major (default: on
+  each node the last GPU of each group learns, the others simulate; all cpu with --device cpu)."""
   learner_devices: tuple[str, ...] | None = None
-  """Device of each learner rank (default: auto)."""
+  """Device of each learner rank (cpu or cuda:<i>; default: auto, as --sim-devices)."""
+  backend: Backend = "auto"
+  """torch.distributed backend: auto (nccl when every rank is on a GPU, else gloo), nccl, or gloo (ranks
+  may then share a GPU)."""
   step_timeout: float = 60.0
-  """Seconds a learner waits for a simulator's step before it checkpoints and exits."""
+  """Seconds a learner waits for a simulator's step, or for the other learners in a collective, before it
+  checkpoints and exits."""
+  start_timeout: float = 600.0
+  """Seconds for what comes first: the handshake, the reset and first step (kernel compile, graph
+  capture) and the learners' first iteration; --step-timeout applies after."""
   idle_timeout: float = 1800.0
   """Seconds a simulator waits for its learner's next actions (the PPO update runs in between)."""
   pipeline: int = 1
@@ -48,6 +57,8 @@ class TopologyCfg:
                        f"steps and infers in one process")
     if self.step_timeout <= 0:
       raise ValueError(f"--step-timeout {self.step_timeout}: must be > 0")
+    if self.start_timeout <= 0:
+      raise ValueError(f"--start-timeout {self.start_timeout}: must be > 0")
     if self.idle_timeout <= 0:
       raise ValueError(f"--idle-timeout {self.idle_timeout}: must be > 0")
 
@@ -75,63 +86,109 @@ class Placement:
   """Every learner (or colocated) rank, for the gradient all-reduce."""
 
 
-def _auto_devices(cfg: TopologyCfg, num_gpus: int) -> tuple[list[str], list[str]]:
-  """Default devices: per learner group, the last GPU learns and the others simulate (cpu without GPUs)."""
+def _auto_devices(cfg: TopologyCfg, num_gpus: int, ranks_per_node: int) -> list[str]:
+  """Default device of every rank: on each node, per learner group, the sims take the node's GPUs in
+  turn and the learner the next one (the last of the group); cpu without GPUs."""
+  world = cfg.world_size
   if num_gpus == 0:
-    return ["cpu"] * (cfg.learners * cfg.sims), ["cpu"] * cfg.learners
-  per_node = cfg.sims + 1 if cfg.sims > 0 else 1
-  sims, learners = [], []
-  for l in range(cfg.learners):
-    base = (l * per_node) % num_gpus if num_gpus >= per_node else 0
-    learners.append(f"cuda:{(base + per_node - 1) % num_gpus}")
-    sims += [f"cuda:{(base + s) % num_gpus}" for s in range(cfg.sims)]
-  return sims, learners
+    return ["cpu"] * world
+  group = cfg.sims + 1 if cfg.sims > 0 else 1
+  devices = [""] * world
+  for node_start in range(0, world, ranks_per_node):
+    ranks = range(node_start, min(node_start + ranks_per_node, world))
+    # the learner (slot 0 of its group) after its sims
+    order = sorted(ranks, key=lambda r: (r // group, r % group == 0 and group > 1, r))
+    for i, r in enumerate(order):
+      devices[r] = f"cuda:{i % num_gpus}"
+  return devices
 
 
-def placement(rank: int, world_size: int, cfg: TopologyCfg, num_gpus: int = 0) -> Placement:
-  """This rank's role and device; errors name the mismatch."""
+def _checked(flag: str, devices: tuple[str, ...], count: int, what: str, num_gpus: int) -> list[str]:
+  """Explicit devices: one per rank of the kind, each cpu or a GPU this node has."""
+  if len(devices) != count:
+    raise ValueError(f"{flag} {' '.join(devices)}: give {count} devices, one per {what}")
+  for d in devices:
+    index = d.removeprefix("cuda:")
+    if d != "cpu" and not (d.startswith("cuda:") and index.isdigit() and int(index) < num_gpus):
+      raise ValueError(f"{flag} {d}: must be cpu or cuda:<i> with i < {num_gpus} (the GPUs this node has)")
+  return list(devices)
+
+
+def _devices(cfg: TopologyCfg, num_gpus: int, device: str, ranks_per_node: int) -> list[str]:
+  """Every rank's device, explicit ones (--sim-devices, --learner-devices) over the defaults."""
+  devices = _auto_devices(cfg, 0 if device == "cpu" else num_gpus, ranks_per_node)
+  if cfg.sims == 0:
+    learner_ranks, sim_ranks = list(range(cfg.learners)), []
+  else:
+    group = cfg.sims + 1
+    learner_ranks = [l * group for l in range(cfg.learners)]
+    sim_ranks = [r for r in range(cfg.world_size) if r % group]
+  if cfg.sim_devices is not None:
+    for r, d in zip(sim_ranks, _checked("--sim-devices", cfg.sim_devices, len(sim_ranks), "sim rank", num_gpus)):
+      devices[r] = d
+  if cfg.learner_devices is not None:
+    for r, d in zip(learner_ranks, _checked("--learner-devices", cfg.learner_devices, cfg.learners, "learner",
+                                            num_gpus)):
+      devices[r] = d
+  return devices
+
+
+def placement(rank: int, world_size: int, cfg: TopologyCfg, num_gpus: int = 0, device: str = "cuda",
+              ranks_per_node: int | None = None) -> Placement:
+  """This rank's role and device; errors name the mismatch. `device` is --device (cpu keeps every
+  default on the CPU); `num_gpus` the GPUs of a node, `ranks_per_node` its ranks (default: one node)."""
   if world_size != cfg.world_size:
     raise ValueError(f"world size {world_size}: --sims {cfg.sims} --learners {cfg.learners} needs {cfg.world_size} ranks")
   if not 0 <= rank < world_size:
     raise ValueError(f"rank {rank}: must lie in [0, {world_size})")
-  sims, learners = _auto_devices(cfg, num_gpus)
-  if cfg.sim_devices is not None:
-    if len(cfg.sim_devices) != cfg.learners * cfg.sims:
-      raise ValueError(f"--sim-devices {cfg.sim_devices}: give {cfg.learners * cfg.sims} devices, one per sim rank")
-    sims = list(cfg.sim_devices)
-  if cfg.learner_devices is not None:
-    if len(cfg.learner_devices) != cfg.learners:
-      raise ValueError(f"--learner-devices {cfg.learner_devices}: give {cfg.learners} devices, one per learner")
-    learners = list(cfg.learner_devices)
+  devices = _devices(cfg, num_gpus, device, ranks_per_node or world_size)
   if cfg.sims == 0:
-    return Placement(rank, "colocated", rank, rank, (), -1, learners[rank], tuple(range(world_size)))
+    return Placement(rank, "colocated", rank, rank, (), -1, devices[rank], tuple(range(world_size)))
   group = cfg.sims + 1
   l, slot = divmod(rank, group)
   learner_rank = l * group
   learner_ranks = tuple(i * group for i in range(cfg.learners))
   sim_ranks = tuple(range(learner_rank + 1, learner_rank + group))
-  if slot == 0:
-    return Placement(rank, "learner", rank, l, sim_ranks, -1, learners[l], learner_ranks)
-  return Placement(rank, "sim", learner_rank, l, sim_ranks, slot - 1, sims[l * cfg.sims + slot - 1], learner_ranks)
+  role = "learner" if slot == 0 else "sim"
+  return Placement(rank, role, learner_rank, l, sim_ranks, slot - 1, devices[rank], learner_ranks)
 
 
-def all_devices(cfg: TopologyCfg, num_gpus: int) -> list[str]:
-  return [placement(r, cfg.world_size, cfg, num_gpus).device for r in range(cfg.world_size)]
+def layout(cfg: TopologyCfg, num_gpus: int = 0, device: str = "cuda",
+           ranks_per_node: int | None = None) -> list[Placement]:
+  """Every rank's placement."""
+  return [placement(r, cfg.world_size, cfg, num_gpus, device, ranks_per_node) for r in range(cfg.world_size)]
 
 
-def backend(devices: list[str]) -> str:
-  """NCCL when every device is CUDA, gloo otherwise."""
-  return "nccl" if devices and all(d.startswith("cuda") for d in devices) else "gloo"
+def backend(cfg: TopologyCfg, ranks: list[Placement], ranks_per_node: int | None = None) -> str:
+  """The run's backend (auto: nccl when every rank is on a GPU, gloo otherwise); a layout NCCL cannot run
+  (a rank on the CPU, or two ranks on one GPU of a node) is refused naming the ranks."""
+  on_gpu = all(p.device.startswith("cuda") for p in ranks)
+  kind = cfg.backend if cfg.backend != "auto" else ("nccl" if on_gpu else "gloo")
+  if kind == "gloo":
+    return kind
+  if not on_gpu:
+    cpu = [p.rank for p in ranks if not p.device.startswith("cuda")]
+    raise ValueError(f"--backend nccl: rank(s) {', '.join(map(str, cpu))} on cpu; NCCL needs every rank on a GPU "
+                     f"(or --backend gloo)")
+  per_node = ranks_per_node or len(ranks)
+  sharing: dict[tuple[int, str], list[int]] = {}
+  for p in ranks:
+    sharing.setdefault((p.rank // per_node, p.device), []).append(p.rank)
+  shared = [(d, rs) for (_, d), rs in sharing.items() if len(rs) > 1]
+  if shared:
+    which = "; ".join(f"ranks {', '.join(map(str, rs))} on {d}" for d, rs in shared)
+    raise ValueError(f"{which}: NCCL needs one GPU per rank; give --sim-devices / --learner-devices that differ, "
+                     f"fewer --sims, or --backend gloo")
+  return kind
 
 
-def describe(cfg: TopologyCfg, num_envs_per_sim: int, num_gpus: int = 0) -> str:
+def describe(cfg: TopologyCfg, num_envs_per_sim: int, num_gpus: int = 0, device: str = "cuda") -> str:
   """A table of every rank, its role, device and envs, for the launch printout."""
   rows = []
-  for r in range(cfg.world_size):
-    p = placement(r, cfg.world_size, cfg, num_gpus)
+  for p in layout(cfg, num_gpus, device):
     envs = num_envs_per_sim if p.role != "learner" else num_envs_per_sim * len(p.sim_ranks)
     what = "envs" if p.role != "learner" else "envs served"
     if p.role == "sim" and cfg.pipeline > 1:
       what += f" ({cfg.pipeline} x {num_envs_per_sim // cfg.pipeline}, pipelined)"
-    rows.append(f"  rank {r:>3}  {p.role:<9}  learner {p.learner_rank:>3}  {p.device:<8}  {envs} {what}")
+    rows.append(f"  rank {p.rank:>3}  {p.role:<9}  learner {p.learner_rank:>3}  {p.device:<8}  {envs} {what}")
   return "\n".join(rows)
