@@ -7,6 +7,10 @@ storage (see `observation_slots`): a received step is unpacked as views, never c
 an error, dies, sends nothing within the step timeout (the start timeout for the handshake, the reset
 and the first step), or a step other than the one expected, raises `SimulatorError` naming its rank, so
 the learner can checkpoint and exit instead of hanging.
+
+Per phase step the host touches the messages once: one status check over all the phase's sims (host
+memory under gloo: no device wait). Headers are written with fills, actions with one copy for all sims;
+buffers the transport writes in host memory for a GPU learner are pinned.
 """
 
 from __future__ import annotations
@@ -39,9 +43,13 @@ class RemoteEnvs(EnvGroup):
     self.sim_specs = learner_handshake(self.sim_ranks, self.comm_device, phases, self.timeout.total_seconds())
     first = self.sim_specs[0]  # the handshake made every sim's spec (per phase) the same
     self.spec = EnvSpec(obs=first.obs, action_dim=first.action_dim, num_envs=first.num_envs * self.blocks,
-                        episode_length=first.episode_length, reward_terms=first.reward_terms)
-    self._use_ring(wire.Ring(wire.step_layout(first), self.blocks, 2, self.comm_device))
-    self.actions = wire.Ring(wire.action_layout(first), self.blocks, 1, self.comm_device)
+                        episode_length=first.episode_length, reward_terms=first.reward_terms,
+                        num_objects=first.num_objects)
+    pin = wire.pin_for(self.comm_device, self.device)
+    self._use_ring(wire.Ring(wire.step_layout(first), self.blocks, 2, self.comm_device, pin_memory=pin))
+    self.actions = wire.Ring(wire.action_layout(first), self.blocks, 1, self.comm_device, pin_memory=pin)
+    self.action_fields = {name: self.actions.field(name)[0] for name in ("header", "actions")}  # [blocks, ...]
+    self.present: tuple[str, ...] | None = None  # the optional StepBatch fields the sims report (first step)
     self.steps = [0] * phases  # steps sent to each phase
     self._sends: list[list] = [[] for _ in range(phases)]
     self._recvs: list[list] = [[] for _ in range(phases)]
@@ -108,7 +116,11 @@ class RemoteEnvs(EnvGroup):
                           for b in self._blocks_of(phase)]
 
   def _check_errors(self, phase: int, slot: int) -> None:
+    """One read of the phase's status words (not one per sim); the failed sims' texts only on failure."""
+    headers = self.fields["header"][slot, phase::self.phases]  # [sims, 4] int64
     expected = self.steps[phase]
+    if not bool(((headers[:, 0] != wire.STATUS_OK) | (headers[:, 1] != expected)).any()):
+      return
     for b in self._blocks_of(phase):
       error = wire.read_error({"header": self.fields["header"][slot, b], "error": self.fields["error"][slot, b]})
       if error is not None:
@@ -117,6 +129,11 @@ class RemoteEnvs(EnvGroup):
       if step != expected:
         raise SimulatorError(f"sim rank {self._rank_of(b)}: sent step {step} of phase {phase}, expected {expected} "
                              f"(a message was lost or repeated)")
+
+  def _read_present(self, phase: int, slot: int) -> tuple[str, ...]:
+    """The optional fields the sims report, from a step header (read once: a task reports the same every step)."""
+    bits = int(self.fields["header"][slot, phase, wire.PRESENT_WORD])
+    return tuple(name for i, name in enumerate(wire.OPTIONAL_FIELDS) if bits >> i & 1)
 
   def _batch(self, phase: int, slot: int) -> StepBatch:
     """The phase's step as views of the ring slot: observations [sims, block_envs, ...]; the small
@@ -128,9 +145,10 @@ class RemoteEnvs(EnvGroup):
 
     obs = {o.name: self.fields[f"obs/{o.name}"][slot, blocks].to(self.device) for o in self.spec.obs}
     terms = self.fields["reward_terms"][slot, blocks]  # [sims, terms, envs]
+    optional = {name: flat(name) if name in self.present else None for name in wire.OPTIONAL_FIELDS}
     return StepBatch(obs=obs, **{name: flat(name) for name in _SMALL_FIELDS},
                      reward_terms={t: terms[:, i].reshape(-1).to(self.device)
-                                   for i, t in enumerate(self.spec.reward_terms)})
+                                   for i, t in enumerate(self.spec.reward_terms)}, **optional)
 
   def reset(self) -> dict[str, torch.Tensor]:
     """Observations after reset, [blocks, block_envs, ...] (views of slot 0: only before the first step)."""
@@ -143,11 +161,11 @@ class RemoteEnvs(EnvGroup):
     if self._sends[phase] or self._recvs[phase]:
       raise RuntimeError(f"phase {phase}: send called twice without a receive in between")
     self.steps[phase] += 1
-    n = self.spec.num_envs // self.blocks
-    for i, b in enumerate(self._blocks_of(phase)):
-      views = self.actions.views(0, b)
-      views["header"].copy_(torch.tensor([wire.COMMAND_STEP, self.steps[phase]]))
-      views["actions"].copy_(actions[i * n:(i + 1) * n])
+    header = self.action_fields["header"][phase::self.phases]  # [sims, 2] int64
+    wire.write_header(header.t(), wire.COMMAND_STEP, self.steps[phase])
+    dst = self.action_fields["actions"][phase::self.phases]  # [sims, block_envs, A]
+    dst.copy_(actions.reshape(dst.shape))
+    for b in self._blocks_of(phase):
       self._sends[phase].append(self._post(dist.isend, self.actions.message(0, b), self._rank_of(b),
                                            "acceptance of its actions"))
     self._post_receive(phase, self._slot(self.steps[phase]))
@@ -162,6 +180,8 @@ class RemoteEnvs(EnvGroup):
       self._check_errors(phase, slot)
     finally:
       self._wait(self._sends[phase], "acceptance of its actions")
+    if self.present is None:
+      self.present = self._read_present(phase, slot)
     self._starting.discard(phase)
     if not self._starting:
       self.timeout = self.step_timeout  # every phase is past its first step (compile, graph capture)
@@ -178,8 +198,7 @@ class RemoteEnvs(EnvGroup):
     """Tell every sim to stop (best effort: a dead sim cannot listen)."""
     stop = max(self.steps) + 1
     for b in self._blocks_of(0):
-      views = self.actions.views(0, b)
-      views["header"].copy_(torch.tensor([wire.COMMAND_STOP, stop]))
+      wire.write_header(self.action_fields["header"][b], wire.COMMAND_STOP, stop)
       try:
         dist.isend(self.actions.message(0, b), dst=self._rank_of(b)).wait(timeout=self.timeout)
       except RuntimeError:

@@ -9,6 +9,9 @@ learner's inference on one half overlaps the stepping of the other.
 An exception inside the env (its reset or a step) is sent to the learner as an error message (so it can
 name it) before this rank exits non-zero; a learner that disappears makes the receive fail instead of
 hanging. Every step message carries the step counter of the actions it answers, which the learner checks.
+
+Per message the host reads one word, the command (it must know whether to step before stepping); headers
+are written with fills, and buffers the transport keeps in host memory for a GPU env are pinned.
 """
 
 from __future__ import annotations
@@ -36,8 +39,9 @@ def run_sim(groups, learner_rank: int, comm_device) -> int:
   spec = groups[0].spec
   sim_handshake(spec, learner_rank, comm_device, phases=len(groups))
   step_layout, action_layout = wire.step_layout(spec), wire.action_layout(spec)
-  out_bufs = [step_layout.buffer(comm_device) for _ in groups]
-  in_buf = action_layout.buffer(comm_device)
+  pin = wire.pin_for(comm_device, getattr(groups[0], "device", "cpu"))
+  out_bufs = [step_layout.buffer(comm_device, pin_memory=pin) for _ in groups]
+  in_buf = action_layout.buffer(comm_device, pin_memory=pin)
   outs, inp = [step_layout.views(b) for b in out_bufs], action_layout.views(in_buf)
   sends = []
   for envs, out, buf in zip(groups, outs, out_bufs):
@@ -51,7 +55,7 @@ def run_sim(groups, learner_rank: int, comm_device) -> int:
   while True:
     for phase, (envs, out, buf) in enumerate(zip(groups, outs, out_bufs)):
       dist.recv(in_buf, src=learner_rank)
-      command, _ = inp["header"].tolist()
+      command = int(inp["header"][0])
       if command == wire.COMMAND_STOP:
         return steps
       sends[phase].wait()  # this phase's last message is out: its buffer may be rewritten
