@@ -239,3 +239,49 @@ def test_training_logs_success_every_iteration_and_the_object_table_every_interv
 def test_negative_object_table_interval_is_refused():
   with pytest.raises(ValueError, match="--learner.object-table-interval -1: must be >= 0"):
     LearnerCfg(object_table_interval=-1)
+
+
+DATA_PARALLEL = """
+import datetime, os, sys, torch, torch.distributed as dist
+sys.path.insert(0, os.environ["TESTS"])
+from test_learner import _cfg
+from disagg.rl import Learner
+from disagg.runtime.collective import Collective
+from disagg.tasks.toy import MemoryEnvs
+rank = int(os.environ["RANK"])
+dist.init_process_group("gloo", rank=rank, world_size=2, timeout=datetime.timedelta(seconds=60))
+collective = Collective(None, "cpu", (0, 1), step_timeout=60.0, start_timeout=60.0)
+part = Learner(MemoryEnvs(4, env_offset=4 * rank), _cfg(), "cpu", seed=0, collective=collective, env_offset=4 * rank,
+               total_envs=8).rollout()
+if rank == 0:
+  whole = Learner(MemoryEnvs(8), _cfg(), "cpu", seed=0).rollout()
+  keys = [k for k in whole if k.startswith("episode/")]
+  assert keys and all(abs(part[k] - whole[k]) <= 1e-5 * max(1.0, abs(whole[k])) for k in keys), (part, whole)
+  print("the same statistics")
+dist.destroy_process_group()
+"""
+
+
+def test_data_parallel_learners_log_the_statistics_of_all_their_envs(tmp_path):
+  """Two learners of 4 envs each sum their statistics through the collective: the same episode count and
+  means as one learner with all 8 (learner 0 alone would count half)."""
+  import os
+  import subprocess
+  import sys
+  from pathlib import Path
+
+  from disagg.runtime.launch import free_port
+
+  script = tmp_path / "dp.py"
+  script.write_text(DATA_PARALLEL)
+  env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
+         "TESTS": str(Path(__file__).resolve().parent)}
+  procs = [subprocess.Popen([sys.executable, str(script)], env={**env, "RANK": str(r)}, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True) for r in range(2)]
+  try:
+    outs = [p.communicate(timeout=180) for p in procs]
+  finally:
+    for p in procs:
+      if p.poll() is None:
+        p.kill()
+  assert "the same statistics" in outs[0][0], outs[0][1][-3000:]
