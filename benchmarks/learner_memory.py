@@ -1,28 +1,56 @@
-"""Learner bytes per environment: our storage vs the layout peers use, plus one PPO mini-batch's activations.
+"""Learner peak memory per env: our layout, with and without the lean path, against the layout peers use.
 
-Ours: observations in env dtype (uint16 depth), LSTM (h, c) only at each sequence start, mini-batches
-gathered by env index. Peers (rsl_rl / rl_games through Isaac Lab): float32 observations and an LSTM
-state stored at every step, and recurrent mini-batches built as padded float32 copies of the observations.
-Activations are the tensors autograd saves for the backward of one mini-batch (measured with
-saved-tensor hooks), divided by its env count, and are the same network for both.
+What is reported is a peak, never a count of saved tensors: one PPO mini-batch (gather its sequences, then
+forward and backward of the paper's CNN-LSTM over its L x B frames) on top of the storage. On CUDA it is
+`torch.cuda.max_memory_allocated` above what is allocated before the step. On CPU each layout and
+resolution runs in a fresh process that reads, per step, its peak resident memory (VmHWM, reset just
+before the step through /proc/self/clear_refs) above its resident memory just before; glibc unmaps freed
+blocks at once there (a fixed mmap threshold), so resident memory follows what is alive. A mini-batch's
+per-env cost is the slope over two mini-batch sizes (weights, gradients, allocator pools and the live
+encoder chunk cancel); the intercept is printed as the fixed part. Storage is its tensors' bytes.
 
-  python benchmarks/learner_memory.py                 # CPU: storage and activations per env
-  python benchmarks/learner_memory.py --device cuda   # also torch.cuda.max_memory_allocated, 1024 envs
+Ours: observations in env dtype (uint16 depth), LSTM (h, c) at each sequence start, mini-batches gathered by
+env index; the lean path recomputes the encoder in chunks of frames in backward (without it the encoder's
+activations are kept). Peers (rsl_rl's recurrent layout): float32 observations, (h, c) at every step, a
+padded float32 copy of every observation for recurrent mini-batching (split_and_pad_trajectories: H x N
+frames when no episode ends inside the horizon, more otherwise), mini-batches as slices of it, activations
+kept. Both run the same network and the same `PPO.evaluate`. A learner of N envs in M mini-batches peaks at
+storage(N) + mini-batch(N / M) + fixed, so per env: storage / N + mini-batch slope / M.
+
+The slope sees the per-env part only where it outgrows the live chunk, which at a few dozen envs takes a
+chunk of a few frames: the table's lean path recomputes `--encoder-chunk` frames at a time (the per-env
+slope does not depend on it) and prints what the model's default chunk adds as a fixed cost.
+
+  python benchmarks/learner_memory.py                   # CPU table, a few minutes on 2 cores
+  python benchmarks/learner_memory.py --check           # + the goal ratio by a second method (torch.profiler)
+  python benchmarks/learner_memory.py --device cuda     # the table with max_memory_allocated
+
+Other scripts call `measure(resolution, envs, lean, device)` (see its docstring).
 """
 
 from __future__ import annotations
 
 import argparse
-import time
+import gc
+import json
+import os
+import subprocess
+import sys
 
 import torch
 
-from disagg.envs.spec import EnvGroup, EnvSpec, ObsSpec
-from disagg.rl import Learner, LearnerCfg, PPOCfg
+from disagg.envs.spec import EnvSpec, ObsSpec, bits
+from disagg.rl import ModelCfg, Policy, PPOCfg
+from disagg.rl.learner import default_groups
+from disagg.rl.ppo import PPO
 from disagg.rl.storage import RolloutStorage
 
 RESOLUTIONS = {"80x60": (60, 80), "160x120": (120, 160), "320x240": (240, 320)}
 PROPRIO, PRIVILEGED, ACTIONS = 75, 50, 11  # the Depth grasp task's group sizes
+LAYOUTS = ("ours", "peers")
+MMAP_THRESHOLD = 65536
+"""Bytes from which glibc maps each block on its own (fixed, so freed blocks go back to the system)."""
+MIB = 2 ** 20
 
 
 def depth_spec(num_envs: int, height: int, width: int, image_dtype: str = "uint16") -> EnvSpec:
@@ -31,119 +59,255 @@ def depth_spec(num_envs: int, height: int, width: int, image_dtype: str = "uint1
                  action_dim=ACTIONS, num_envs=num_envs, episode_length=600)
 
 
-class FakeDepthEnvs(EnvGroup):
-  """Random observations of the Depth task's shapes, so the learner can run without a simulator."""
+def _fill(x: torch.Tensor) -> None:
+  """Touch every page with plausible values (depth in millimetres)."""
+  if x.dtype == torch.uint16:
+    bits(x).random_(500, 1300)
+  elif x.is_floating_point():
+    x.normal_()
 
-  def __init__(self, spec: EnvSpec, device) -> None:
-    self.spec, self.device = spec, torch.device(device)
 
-  def _obs(self):
-    n = self.spec.num_envs
-    out = {"proprio": torch.randn(n, PROPRIO, device=self.device),
-           "privileged": torch.randn(n, PRIVILEGED, device=self.device)}
-    h, w = self.spec.group("depth").shape[1:]
-    out["depth"] = torch.randint(500, 1300, (n, 1, h, w), device=self.device).to(torch.uint16)
+class _Learner:
+  """The paper's policy, PPO and one layout's storage for `envs` envs; `batch(b)` gives a mini-batch of b
+  envs' sequences the way that layout builds it."""
+
+  def __init__(self, layout: str, resolution: str, envs: int, lean: bool, encoder_chunk: int | None,
+               horizon: int, device) -> None:
+    height, width = RESOLUTIONS[resolution]
+    spec = depth_spec(envs, height, width, "uint16" if layout == "ours" else "float32")
+    model = ModelCfg(recompute_encoder=lean and layout == "ours")
+    if encoder_chunk is not None:
+      model.encoder_chunk = encoder_chunk
+    torch.manual_seed(0)
+    actor, critic = default_groups(spec.names, ("depth",))
+    self.policy = Policy(spec, model, actor, critic).to(device)
+    self.ppo = PPO(self.policy, PPOCfg(horizon=horizon, seq_len=horizon), device)
+    cores = {"actor": self.policy.actor_core, "critic": self.policy.critic_core}
+    shapes = {k: (c.layers, c.hidden) for k, c in cores.items()}
+    # Peers keep a state at every step: sequences of length 1 in our storage's terms.
+    self.storage = RolloutStorage(spec, spec.names, horizon, horizon if layout == "ours" else 1, shapes, device)
+    self.padded = {g: torch.empty(horizon, envs, *spec.group(g).shape, device=device)  # [H, N, ...] float32
+                   for g in spec.names} if layout == "peers" else {}
+    for t in (*self.storage.tensors(), *self.padded.values()):
+      _fill(t)
+    self.layout, self.device = layout, torch.device(device)
+
+  def storage_bytes(self) -> int:
+    return self.storage.nbytes() + sum(t.numel() * t.element_size() for t in self.padded.values())
+
+  def batch(self, b: int) -> dict:
+    if self.layout == "ours":
+      return self.storage.sequences(torch.arange(b, device=self.device))
+    s = self.storage
+    first = {core: (h[0][:, :b].clone(), c[0][:, :b].clone()) for core, (h, c) in s.states.items()}
+    return {"obs": {g: x[:, :b] for g, x in self.padded.items()}, "starts": s.starts[:, :b], "states": first,
+            "actions": s.actions[:, :b], "advantages": s.advantages[:, :b]}
+
+  def step(self, b: int) -> None:
+    """One mini-batch of b envs: gather, forward, PPO's surrogate and value loss, backward."""
+    self.ppo.optimizer.zero_grad(set_to_none=True)
+    batch = self.batch(b)
+    mean, value = self.ppo.evaluate(batch)
+    log_prob = self.ppo.distribution(mean).log_prob(batch["actions"]).sum(-1)
+    (-(log_prob * batch["advantages"]).mean() + value.square().mean()).backward()
+
+  def warm_up(self) -> None:
+    """Adam's moments exist before the measured step, as in any iteration but the first, and one env's
+    single step has run the kernels once (a whole mini-batch of one env costs as much as any: the LSTM's
+    per-step weight gradients dominate the time on CPU)."""
+    obs = {g: x[0, 0, :1] for g, x in self.storage.obs.items()}
+    starts = torch.ones(1, dtype=torch.bool, device=self.device)
+    mean, value, _ = self.policy.act(obs, self.policy.initial_state(1, self.device), starts)
+    (mean.sum() + value.sum()).backward()
+    self.ppo.optimizer.step()
+    self.ppo.optimizer.zero_grad(set_to_none=True)
+
+
+def _resident(field: str) -> int:
+  """VmRSS or VmHWM of this process, bytes."""
+  with open("/proc/self/status") as f:
+    for line in f:
+      if line.startswith(field + ":"):
+        return int(line.split()[1]) * 1024
+  raise RuntimeError(f"/proc/self/status has no {field}: the CPU method needs Linux")
+
+
+def _settle(learner: _Learner) -> None:
+  """Free the last step's gradients before a baseline: every step then allocates its own (a fixed cost)."""
+  learner.ppo.optimizer.zero_grad(set_to_none=True)
+  gc.collect()
+
+
+def _cpu_peak(learner: _Learner, b: int) -> int:
+  _settle(learner)
+  before = _resident("VmRSS")
+  with open("/proc/self/clear_refs", "w") as f:  # resets VmHWM to the current resident memory
+    f.write("5")
+  learner.step(b)
+  return _resident("VmHWM") - before
+
+
+def _profiler_peak(learner: _Learner, b: int) -> int:
+  """Largest sum of live tensor bytes during the step, from torch.profiler's allocation timeline."""
+  from torch.profiler import ProfilerActivity, profile
+  from torch.profiler._memory_profiler import Action
+
+  _settle(learner)
+  with profile(activities=[ProfilerActivity.CPU], profile_memory=True, record_shapes=True, with_stack=True) as prof:
+    learner.step(b)
+  live = peak = 0
+  for _, action, _, size in prof._memory_profile().timeline:
+    if action == Action.CREATE:
+      live += size
+      peak = max(peak, live)
+    elif action == Action.DESTROY:
+      live -= size
+  return peak
+
+
+def _cuda_peak(learner: _Learner, b: int) -> tuple[int, int]:
+  """(mini-batch peak above what was allocated before it, absolute peak) in bytes."""
+  _settle(learner)
+  torch.cuda.synchronize(learner.device)
+  before = torch.cuda.memory_allocated(learner.device)
+  torch.cuda.reset_peak_memory_stats(learner.device)
+  learner.step(b)
+  torch.cuda.synchronize(learner.device)
+  peak = torch.cuda.max_memory_allocated(learner.device)
+  return peak - before, peak
+
+
+def _run(layout: str, resolution: str, envs: int, lean: bool, device: str, encoder_chunk: int | None,
+         horizon: int, num_minibatches: int, method: str,
+         steps: list[tuple[int, int | None]] | None = None) -> list[dict]:
+  """This process's measurements of one setting: a mini-batch of envs / num_minibatches envs, or each of
+  `steps` (mini-batch envs, encoder chunk) in turn, each peak from its own baseline."""
+  learner = _Learner(layout, resolution, envs, lean, encoder_chunk, horizon, device)
+  learner.warm_up()
+  model = learner.policy.encoders["depth"].cfg
+  out = []
+  for b, chunk in steps or [(max(envs // num_minibatches, 1), model.encoder_chunk)]:
+    model.encoder_chunk = model.encoder_chunk if chunk is None else chunk
+    row = {"layout": layout, "resolution": resolution, "envs": envs, "minibatch_envs": b, "lean": lean,
+           "encoder_chunk": model.encoder_chunk, "device": device, "storage_bytes": learner.storage_bytes()}
+    if torch.device(device).type == "cuda":
+      row["minibatch_peak_bytes"], row["peak_bytes"] = _cuda_peak(learner, b)
+      row["method"] = "cuda max_memory_allocated"
+    else:
+      row["minibatch_peak_bytes"] = _profiler_peak(learner, b) if method == "profiler" else _cpu_peak(learner, b)
+      row["peak_bytes"] = row["storage_bytes"] + row["minibatch_peak_bytes"]
+      row["method"] = "torch.profiler live tensors" if method == "profiler" else "peak RSS"
+    row["peak_bytes_per_env"] = row["peak_bytes"] / envs
+    out.append(row)
+  return out
+
+
+def _measure(**args) -> list[dict]:
+  """`_run` in this process on CUDA, in a fresh one on CPU."""
+  if torch.device(args["device"]).type == "cuda":
+    out = _run(**args)
+    torch.cuda.empty_cache()
     return out
-
-  def reset(self):
-    return self._obs()
-
-  def step(self, actions):
-    from disagg.envs.spec import StepBatch
-
-    n = self.spec.num_envs
-    zeros = torch.zeros(n, dtype=torch.bool, device=self.device)
-    return StepBatch(obs=self._obs(), reward=torch.zeros(n, device=self.device), terminated=zeros, truncated=zeros,
-                     episode_return=torch.zeros(n, device=self.device), episode_length=torch.zeros(n, dtype=torch.long,
-                     device=self.device), episode_success=zeros)
-
-  def close(self):
-    pass
+  env = os.environ | {"MALLOC_MMAP_THRESHOLD_": str(MMAP_THRESHOLD)}
+  done = subprocess.run([sys.executable, __file__, "--child", json.dumps(args)], env=env, capture_output=True,
+                        text=True)
+  if done.returncode != 0:
+    raise RuntimeError(f"measuring {args} failed:\n{done.stderr[-4000:]}")
+  return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def activation_bytes(learner: Learner, envs_in_batch: int) -> tuple[int, int]:
-  """(saved-for-backward bytes, gathered observation bytes) of one mini-batch of `envs_in_batch` envs."""
-  storage = learner.storage
-  batch = storage.sequences(torch.arange(envs_in_batch, device=storage.device))
-  gathered = sum(t.numel() * t.element_size() for t in batch["obs"].values())
-  weights = {p.untyped_storage().data_ptr() for p in learner.policy.parameters()}
-  storages: dict[int, int] = {}
+def measure(resolution: str, envs: int, lean: bool, device: str = "cpu", layout: str = "ours",
+            encoder_chunk: int | None = None, horizon: int = 16, num_minibatches: int = 4,
+            method: str = "rss") -> dict:
+  """Peak learner memory of `envs` envs at `resolution` ('80x60', '160x120', '320x240') for one PPO
+  mini-batch of envs / num_minibatches envs over `horizon` steps, the paper's depth model.
 
-  def pack(t):  # count each saved storage once, and not the weights autograd keeps references to
-    ptr = t.untyped_storage().data_ptr()
-    if ptr not in weights:
-      storages[ptr] = t.untyped_storage().nbytes()
-    return t
-
-  with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-    mean, value = learner.ppo.evaluate(batch)
-    (mean.square().mean() + value.square().mean()).backward()
-  learner.policy.zero_grad(set_to_none=True)
-  return sum(storages.values()), gathered
-
-
-def peer_storage_bytes(spec_f32: EnvSpec, horizon: int, state_shapes) -> int:
-  """Float32 observations and an LSTM state at every step (sequence length 1 keeps one per step)."""
-  groups = spec_f32.names
-  return RolloutStorage(spec_f32, groups, horizon, 1, state_shapes, "meta").nbytes()
+  `lean`: our encoder recomputed in chunks of `encoder_chunk` frames (None: the model's default) instead of
+  keeping its activations; `layout`: 'ours' or 'peers' (peers are never lean). On CUDA it runs in this
+  process: 'peak_bytes' is `max_memory_allocated` over the mini-batch (weights, Adam, gradients, storage
+  and the step's peak), 'peak_bytes_per_env' that / envs. On CPU it runs in a fresh process, and
+  'peak_bytes' is the storage plus the mini-batch's peak resident memory (`method` 'rss') or peak live
+  tensor bytes (`method` 'profiler'). Also returns 'storage_bytes', 'minibatch_peak_bytes' (above what
+  was allocated before the step), 'minibatch_envs', 'method'.
+  """
+  if resolution not in RESOLUTIONS:
+    raise ValueError(f"resolution {resolution}: must be one of {', '.join(RESOLUTIONS)}")
+  if layout not in LAYOUTS:
+    raise ValueError(f"layout {layout}: must be one of {', '.join(LAYOUTS)}")
+  if envs < 1:
+    raise ValueError(f"envs {envs}: must be >= 1")
+  return _measure(layout=layout, resolution=resolution, envs=envs, lean=lean, device=device,
+                  encoder_chunk=encoder_chunk, horizon=horizon, num_minibatches=num_minibatches, method=method)[0]
 
 
-def measure(h: int, w: int, args, device, recompute: bool) -> dict[str, float]:
-  """Per-env bytes of our learner and of the peer layout at one resolution."""
-  spec = depth_spec(args.num_envs, h, w)
-  cfg = LearnerCfg(ppo=PPOCfg(horizon=args.horizon, seq_len=args.horizon))
-  cfg.model.recompute_encoder = recompute
-  learner = Learner(FakeDepthEnvs(spec, device), cfg, device)
-  learner.rollout()
-  batch_envs = args.num_envs // args.num_minibatches
-  saved, gathered = activation_bytes(learner, batch_envs)
-  states = {k: (c.layers, c.hidden) for k, c in (("actor", learner.policy.actor_core),
-                                                ("critic", learner.policy.critic_core))}
-  peer_spec = depth_spec(args.num_envs, h, w, image_dtype="float32")
-  padded = sum(s.nbytes for s in peer_spec.obs) * args.horizon * batch_envs  # padded float32 copy of the batch
-  n = args.num_envs
-  return {"storage": learner.storage.nbytes() / n, "activations": (saved + gathered) / n,
-          "peer_storage": peer_storage_bytes(peer_spec, args.horizon, states) / n, "saved": saved / n,
-          "peer_activations": (saved + padded) / n}
+def per_env(resolution: str, layout: str, lean: bool, args, method: str = "rss",
+            default_chunk: bool = False) -> dict[str, float]:
+  """Storage per env, the mini-batch's slope (per mini-batch env) and intercept over `args.sizes`, from one
+  process; `default_chunk`: also the small mini-batch with the model's default chunk ('default')."""
+  small, large = args.sizes
+  chunk = args.encoder_chunk if lean else None
+  steps = [(small, chunk), (large, chunk)] + ([(small, ModelCfg.encoder_chunk)] if default_chunk else [])
+  rows = _measure(layout=layout, resolution=resolution, envs=large * args.num_minibatches, lean=lean,
+                  device=args.device, encoder_chunk=chunk, horizon=args.horizon,
+                  num_minibatches=args.num_minibatches, method=method, steps=steps)
+  peaks = [r["minibatch_peak_bytes"] for r in rows]
+  slope = (peaks[1] - peaks[0]) / (large - small)
+  storage = rows[0]["storage_bytes"] / rows[0]["envs"]
+  out = {"storage": storage, "minibatch": slope, "fixed": peaks[0] - slope * small,
+         "total": storage + slope / args.num_minibatches}
+  if default_chunk:  # what the default chunk adds over the small ones is fixed
+    out["default_fixed"] = out["fixed"] + peaks[2] - peaks[0]
+  return out
 
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--device", default="cpu")
-  parser.add_argument("--num-envs", type=int, default=16, help="envs of the CPU measurement (bytes scale linearly)")
-  parser.add_argument("--num-minibatches", type=int, default=4, help="PPO mini-batches (a mini-batch is N/M envs)")
-  parser.add_argument("--horizon", type=int, default=16)
-  parser.add_argument("--gpu-envs", type=int, default=1024, help="envs of the GPU peak-memory run (160x120)")
+  parser.add_argument("--sizes", type=int, nargs=2, default=(16, 32), help="mini-batch envs of the slope")
+  parser.add_argument("--num-minibatches", type=int, default=PPOCfg.num_minibatches)
+  parser.add_argument("--horizon", type=int, default=PPOCfg.horizon)
+  parser.add_argument("--encoder-chunk", type=int, default=2,
+                      help="frames per recompute chunk of the table's lean path")
+  parser.add_argument("--resolutions", nargs="+", default=list(RESOLUTIONS), choices=list(RESOLUTIONS))
+  parser.add_argument("--check", action="store_true", help="also the goal ratio from torch.profiler's live tensors")
+  parser.add_argument("--child", help=argparse.SUPPRESS)
   args = parser.parse_args()
-  device = "cuda:0" if args.device == "cuda" else args.device
-  mib = 2 ** 20
-
-  print(f"learner MiB per env on {device}: storage + activations of one PPO mini-batch (N/{args.num_minibatches} "
-        f"envs) / N; paper depth model (CNN [16,32,64,128] -> LSTM 2x1024 -> MLP [512,512,256]; critic LSTM "
-        f"1024 -> MLP [1024,512]), horizon {args.horizon}")
-  print("| resolution | ours storage | ours activations | ours total | peers storage | peers activations | "
-        "peers total | ours / peers | ours without encoder recompute / peers |")
-  print("|---|---|---|---|---|---|---|---|---|")
-  for name, (h, w) in RESOLUTIONS.items():
-    lean = measure(h, w, args, device, recompute=True)
-    full = measure(h, w, args, device, recompute=False)
-    ours = lean["storage"] + lean["activations"]
-    ours_full = full["storage"] + full["activations"]
-    peers = full["peer_storage"] + full["peer_activations"]
-    print(f"| {name} | {lean['storage'] / mib:.3f} | {lean['activations'] / mib:.3f} | {ours / mib:.3f} | "
-          f"{full['peer_storage'] / mib:.3f} | {full['peer_activations'] / mib:.3f} | {peers / mib:.3f} | "
-          f"{ours / peers:.3f} | {ours_full / peers:.3f} |")
-  if device.startswith("cuda"):
-    spec = depth_spec(args.gpu_envs, 120, 160)
-    learner = Learner(FakeDepthEnvs(spec, device), LearnerCfg(ppo=PPOCfg(horizon=args.horizon)), device)
-    torch.cuda.synchronize()
-    torch.cuda.reset_peak_memory_stats()
-    start = time.perf_counter()
-    learner.iterate(1)
-    torch.cuda.synchronize()
-    print(f"\n{torch.cuda.get_device_name(0)}: one full iteration, {args.gpu_envs} envs, 160x120: "
-          f"max_memory_allocated {torch.cuda.max_memory_allocated() / 2**30:.2f} GiB, "
-          f"{time.perf_counter() - start:.2f} s")
+  if args.child:
+    print(json.dumps(_run(**json.loads(args.child))))
+    return
+  if not 1 <= args.sizes[0] < args.sizes[1]:
+    raise ValueError(f"--sizes {args.sizes[0]} {args.sizes[1]}: need 1 <= small < large")
+  args.device = "cuda:0" if args.device == "cuda" else args.device
+  cuda = args.device.startswith("cuda")
+  method = "max_memory_allocated" if cuda else "peak RSS above the step's baseline, a fresh process per layout"
+  print(f"learner MiB per env on {args.device} ({method}; slope over mini-batches of {args.sizes[0]} and "
+        f"{args.sizes[1]} envs): storage / N + mini-batch peak slope / {args.num_minibatches} (N envs in "
+        f"{args.num_minibatches} mini-batches); paper depth model, horizon {args.horizon}; lean = encoder "
+        f"recomputed {args.encoder_chunk} frames at a time; fixed = the mini-batch peak's intercept, MiB")
+  print("| resolution | ours storage | ours mini-batch (lean) | ours total (lean) | ours mini-batch (not lean) | "
+        "ours total (not lean) | peers storage | peers mini-batch | peers total | lean / peers | "
+        f"not lean / peers | fixed: lean, not lean, peers | fixed, lean with the default "
+        f"{ModelCfg.encoder_chunk}-frame chunk |")
+  print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+  for name in args.resolutions:
+    lean = per_env(name, "ours", True, args, default_chunk=True)
+    full = per_env(name, "ours", False, args)
+    peers = per_env(name, "peers", False, args)
+    print(f"| {name} | {lean['storage'] / MIB:.3f} | {lean['minibatch'] / MIB:.3f} | {lean['total'] / MIB:.3f} | "
+          f"{full['minibatch'] / MIB:.3f} | {full['total'] / MIB:.3f} | {peers['storage'] / MIB:.3f} | "
+          f"{peers['minibatch'] / MIB:.3f} | {peers['total'] / MIB:.3f} | {lean['total'] / peers['total']:.3f} | "
+          f"{full['total'] / peers['total']:.3f} | {lean['fixed'] / MIB:.0f}, {full['fixed'] / MIB:.0f}, "
+          f"{peers['fixed'] / MIB:.0f} | {lean['default_fixed'] / MIB:.0f} |", flush=True)
+  if args.check and not cuda:
+    print("\nsecond method: peak of live tensor bytes during the step (torch.profiler's allocation timeline), "
+          "same slope, MiB per env")
+    print("| resolution | ours mini-batch (lean) | ours total (lean) | peers mini-batch | peers total | lean / peers |")
+    print("|---|---|---|---|---|---|")
+    for name in args.resolutions:
+      lean = per_env(name, "ours", True, args, "profiler")
+      peers = per_env(name, "peers", False, args, "profiler")
+      print(f"| {name} | {lean['minibatch'] / MIB:.3f} | {lean['total'] / MIB:.3f} | {peers['minibatch'] / MIB:.3f} "
+            f"| {peers['total'] / MIB:.3f} | {lean['total'] / peers['total']:.3f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ def small_model(**kw) -> ModelCfg:
 
 def minibatch() -> dict:
   g = torch.Generator().manual_seed(0)
-  obs = {"proprio": torch.randn(LENGTH, WIDTH, 5, generator=g), "privileged": torch.randn(LENGTH, WIDTH, 4, generator=g),
+  obs = {"proprio": torch.randn(LENGTH, WIDTH, 5, generator=g),
+         "privileged": torch.randn(LENGTH, WIDTH, 4, generator=g),
          "depth": torch.randint(400, 1400, (LENGTH, WIDTH, 1, 12, 16), generator=g).to(torch.uint16)}
   starts = torch.rand(LENGTH, WIDTH, generator=g) < 0.3  # [L, B] bool: episodes start inside the sequences
   states = {"actor": (torch.randn(2, WIDTH, 16, generator=g), torch.randn(2, WIDTH, 16, generator=g)),
