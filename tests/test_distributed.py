@@ -316,7 +316,7 @@ def test_a_second_stop_signal_waits_for_the_checkpoint():
 
 
 FAULTY_SIM = textwrap.dedent("""
-  import os, datetime, torch, torch.distributed as dist
+  import os, datetime, time, torch, torch.distributed as dist
   from disagg.envs.spec import EnvGroup, EnvSpec, ObsSpec, StepBatch
   from disagg.runtime import sim_worker, wire
   from disagg.runtime.remote import RemoteEnvs, SimulatorError
@@ -327,11 +327,15 @@ FAULTY_SIM = textwrap.dedent("""
   class Env(EnvGroup):
     spec = EnvSpec(obs=(ObsSpec("proprio", (2,), "float32"),), action_dim=1, num_envs=N, episode_length=10)
     device = torch.device("cpu")
+    steps = 0
     def reset(self):
       if case == "reset":
         raise RuntimeError("the reset broke")
+      time.sleep(2.0 if case == "slow" else 0.0)  # within the start timeout, over the step timeout
       return {"proprio": torch.zeros(N, 2)}
     def step(self, actions):
+      self.steps += 1
+      time.sleep({1: 2.0, 2: 4.0}.get(self.steps, 0.0) if case == "slow" else 0.0)  # the first step too; not the second
       z = torch.zeros(N, dtype=torch.bool)
       return StepBatch(obs={"proprio": torch.zeros(N, 2)}, reward=torch.zeros(N), terminated=z, truncated=z,
                        episode_return=torch.zeros(N), episode_length=torch.zeros(N, dtype=torch.int64),
@@ -342,9 +346,10 @@ FAULTY_SIM = textwrap.dedent("""
     wire.pack_step = lambda views, spec, batch, step: pack(views, spec, batch, step + 1)
   try:
     if rank == 0:
-      envs = RemoteEnvs((1,), "cpu", "cpu", 10.0)
-      envs.step(torch.zeros(N, 1))
-      print("stepped")
+      envs = RemoteEnvs((1,), "cpu", "cpu", step_timeout=1.0, start_timeout=10.0)
+      for i in range(2):
+        envs.step(torch.zeros(N, 1))
+        print("stepped", i)
     else:
       sim_worker.run_sim([Env()], 0, "cpu")
   except SimulatorError as err:
@@ -357,6 +362,7 @@ FAULTY_SIM = textwrap.dedent("""
 @pytest.mark.parametrize("case, named", [
   ("reset", "sim rank 1 failed: RuntimeError: the reset broke"),
   ("counter", "sim rank 1: sent step 2 of phase 0, expected 1 (a message was lost or repeated)"),
+  ("slow", "sim rank 1: no step message within 1 s"),
 ])
 def test_simulator_faults_reach_the_learner_naming_the_rank(tmp_path, case, named):
   from disagg.runtime.launch import free_port
@@ -373,3 +379,4 @@ def test_simulator_faults_reach_the_learner_naming_the_rank(tmp_path, case, name
       if p.poll() is None:
         p.kill()
   assert f"learner: {named}" in outs[0][0], outs[0]
+  assert ("stepped 0" in outs[0][0]) == (case == "slow"), "the reset and first step have the start timeout"
