@@ -47,3 +47,22 @@ def test_play_of_the_state_task_films_through_an_unobserved_camera(tmp_path):
                "--resolution", "80x60", "--actions", "zero", "--device", "cpu", "--out", str(out)])
   assert code == 0
   assert imageio.imread(out / "frames.png").std() > 1.0
+
+
+def test_play_runs_the_scripted_grasp_and_reports_its_success_rate(tmp_path, capsys):
+  out = tmp_path / "oracle"
+  code = main(["play", "--task", "Disagg-Grasp-KukaAllegro-State", "--num-envs", "1", "--steps", "30",
+               "--resolution", "80x60", "--actions", "oracle", "--device", "cpu", "--out", str(out)])
+  assert code == 0
+  printed = capsys.readouterr().out
+  assert "oracle actions" in printed and "success rate 0.000" in printed  # 0.5 s: still approaching
+  assert imageio.imread(out / "frames.png").std() > 1.0 and (out / "video.mp4").stat().st_size > 0
+
+
+def test_the_scripted_grasp_needs_the_palm_action_space(tmp_path, capsys):
+  out = tmp_path / "oracle"
+  code = main(["play", "--task", "Disagg-Grasp-KukaAllegro-State", "--num-envs", "1", "--steps", "2",
+               "--action", "joint", "--actions", "oracle", "--device", "cpu", "--out", str(out)])
+  assert code == 2
+  assert "--actions oracle drives the palm action space" in capsys.readouterr().err
+  assert not out.exists()

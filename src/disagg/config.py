@@ -67,14 +67,15 @@ class TaskSelect:
 
 @dataclass
 class PlayCfg(TaskSelect):
-  """`disagg play`: step a task with zero or random actions and save what its cameras see."""
+  """`disagg play`: step a task with zero, random or scripted actions and save what its cameras see."""
 
   steps: int = 120
   """Environment steps to run."""
   checkpoint: Path | None = None
   """A `disagg train` checkpoint: run its policy deterministically instead of --actions."""
-  actions: Literal["zero", "random"] = "random"
-  """Actions to send: all zeros, or uniform in [-1, 1]."""
+  actions: Literal["zero", "random", "oracle"] = "random"
+  """Actions to send: all zeros, uniform in [-1, 1], or the scripted grasp (palm actions; about 7 s of
+  steps, e.g. --steps 480)."""
   out: Path = Path("out/play")
   """Folder for frames.png (a grid of several worlds) and video.mp4 (one world)."""
   grid_worlds: int = 8

@@ -1,4 +1,5 @@
-"""`disagg play`: step a task with zero or random actions, report env-steps/s, save frames and a video."""
+"""`disagg play`: step a task with zero, random or scripted (oracle) actions, report env-steps/s and the
+success rate, save frames and a video."""
 
 from __future__ import annotations
 
@@ -38,12 +39,17 @@ def _pictures(env, obs, kind: str, near: float, far: float, worlds: int) -> list
 
 
 class _Actor:
-  """Where play's actions come from: zeros, uniform noise, or a checkpoint's policy (its mean)."""
+  """Where play's actions come from: zeros, uniform noise, the scripted grasp, or a checkpoint's policy
+  (its mean)."""
 
-  def __init__(self, cfg: PlayCfg, envs) -> None:
+  def __init__(self, cfg: PlayCfg, envs, env, task) -> None:
     self.cfg, self.envs = cfg, envs
     self.generator = torch.Generator(device=envs.device).manual_seed(cfg.seed)
-    self.policy = None
+    self.policy = self.oracle = None
+    if cfg.checkpoint is None and cfg.actions == "oracle":
+      from disagg.tasks.grasp.oracle import GraspOracle
+
+      self.oracle = GraspOracle(env, task.table.goal)
     if cfg.checkpoint is not None:
       from disagg.rl.train import load_policy
 
@@ -57,6 +63,8 @@ class _Actor:
     if self.policy is not None:
       mean, _, self.state = self.policy.act(obs, self.state, self.starts)
       return mean.clamp(-1.0, 1.0)
+    if self.oracle is not None:
+      return self.oracle()
     if self.cfg.actions == "zero":
       return torch.zeros(n, dim, device=self.envs.device)
     return torch.rand(n, dim, device=self.envs.device, generator=self.generator) * 2 - 1
@@ -78,13 +86,15 @@ def run_play(cfg: PlayCfg) -> dict[str, float]:
     raise ValueError(f"--steps {cfg.steps}: must be >= 1")
   if cfg.checkpoint is not None and not Path(cfg.checkpoint).is_file():
     raise ValueError(f"--checkpoint {cfg.checkpoint}: no such checkpoint")
+  if cfg.actions == "oracle" and task.action != "palm":
+    raise ValueError(f"--actions oracle drives the palm action space: --action {task.action} is not 'palm'")
   task.viewer_camera = task.kind == "state"
   device = resolve_device(cfg.device)
   print(f"[disagg] building {cfg.num_envs} worlds of {cfg.task} on {device} (MuJoCo Warp compiles its "
         "kernels on first use, then caches them)", flush=True)
   env = make_env(cfg.task, cfg.num_envs, device=device, cfg=task, play=True, seed=cfg.seed)
   envs = LocalEnvs(env)
-  actor = _Actor(cfg, envs)
+  actor = _Actor(cfg, envs, env, task)
   worlds = min(cfg.grid_worlds, cfg.num_envs)
   near, far = task.camera.near, task.camera.far
   every = max(1, round(1.0 / (env.step_dt * cfg.video_fps)))
@@ -113,12 +123,14 @@ def run_play(cfg: PlayCfg) -> dict[str, float]:
   tiles = [fr.upscale(p, scale) for p in _pictures(env, obs, task.kind, near, far, worlds)]
   fr.write_png(out / "frames.png", fr.grid(tiles, columns=min(4, worlds)))
   fr.write_video(out / "video.mp4", video, fps=cfg.video_fps)
-  # Play episodes are endless: success is the fraction of worlds whose object reached the goal.
+  # Play episodes end only on a held success (or the object leaving the workspace): success is the
+  # fraction of worlds that held their object at the goal at least once.
   success_rate = float(succeeded.float().mean())
   figures = {"env_steps_per_s": steps_per_s, "success_rate": success_rate}
   source = f"policy {cfg.checkpoint}" if cfg.checkpoint else f"{cfg.actions} actions"
+  hold = task.rewards.hold_s
   print(f"[disagg] {cfg.task}: {cfg.num_envs} envs on {device}, {source}, {steps_per_s:,.1f} env-steps/s "
-        f"(excluding the first step), success rate {success_rate:.3f} (object within the goal threshold "
-        f"at least once in {cfg.steps} steps)")
+        f"(excluding the first step), success rate {success_rate:.3f} (object held within "
+        f"{task.rewards.success_threshold} m of the goal for {hold} s at least once in {cfg.steps} steps)")
   print(f"[disagg] wrote {out / 'frames.png'} and {out / 'video.mp4'}")
   return figures

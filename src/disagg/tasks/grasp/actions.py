@@ -61,12 +61,14 @@ class PalmActionCfg:
 
   pos_lo: tuple[float, float, float] = (0.25, -0.35, 0.28)
   """Lower corner of the commanded palm position box, env frame [m]."""
-  pos_hi: tuple[float, float, float] = (0.75, 0.35, 0.80)
-  """Upper corner of the commanded palm position box, env frame [m]."""
+  pos_hi: tuple[float, float, float] = (0.75, 0.35, 0.90)
+  """Upper corner of the commanded palm position box, env frame [m] (high enough that an object held
+  ~10 cm below the palm reaches the 0.75 m goal)."""
   euler_lo: tuple[float, float, float] = (-0.6, -0.6, -1.6)
-  """Lower bounds of palm roll, pitch, yaw about the nominal palm-down orientation [rad]."""
+  """Lower bounds of the palm's roll, pitch, yaw about the env's x, y, z axes, applied to the nominal
+  palm-down orientation (yaw turns the hand about the vertical) [rad]."""
   euler_hi: tuple[float, float, float] = (0.6, 0.6, 1.6)
-  """Upper bounds of palm roll, pitch, yaw about the nominal palm-down orientation [rad]."""
+  """Upper bounds of the palm's roll, pitch, yaw about the env's x, y, z axes [rad]."""
   nominal_quat: tuple[float, float, float, float] = (0.0, 0.7071068, 0.0, -0.7071068)
   """Palm orientation (w, x, y, z) at zero Euler action: palm facing down, fingers toward the robot."""
   table_clearance: float = 0.03
@@ -206,7 +208,8 @@ class PalmSynergyAction(DifferentialIKAction):
     self._goal_pos[:] = pos + self._env.scene.env_origins
     euler = self._box(actions[:, 3:6], self._euler_lo, self._euler_hi)
     delta = quat_from_euler_xyz(euler[:, 0], euler[:, 1], euler[:, 2])
-    self._goal_quat[:] = quat_mul(self._nominal, delta)
+    # Turned in the env frame: applied in the palm frame, "yaw" would spin the hand about its finger axis.
+    self._goal_quat[:] = quat_mul(delta, self._nominal)
     self._track_goal()
     activation = self._box(actions[:, 6:], self._synergy_lo, self._synergy_hi)
     fingers = torch.clamp(self._finger_origin + activation @ self._synergies, self._finger_lo, self._finger_hi)

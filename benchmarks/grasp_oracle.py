@@ -1,0 +1,89 @@
+"""The scripted grasp (tasks/grasp/oracle.py) on every object: is the task solvable through its actions?
+
+One world per object (world i holds object i), the State task with its palm actions and domain
+randomization on, at the initial and at the terminal DR ranges. A world succeeds when its object stays
+within the success threshold of the goal for hold_s (2 s) at least once; the hold is timed here from the
+env's instantaneous success flag (judged before an auto-reset), so a success-hold reset does not hide it.
+Prints the success fraction overall and per object family, and the env's own count of held successes.
+
+  python benchmarks/grasp_oracle.py                       # all 140 objects, initial and terminal ranges
+  python benchmarks/grasp_oracle.py --num-envs 12 --ranges initial
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from collections import defaultdict
+
+
+def run(num_envs: int, ranges: str, seconds: float | None, seed: int) -> dict:
+  import torch
+
+  from disagg.tasks import make_env, task_cfg
+  from disagg.tasks.grasp.objects import load_objects
+  from disagg.tasks.grasp.oracle import GraspOracle, OracleCfg
+
+  name = "Disagg-Grasp-KukaAllegro-State"
+  cfg = task_cfg(name)
+  cfg.action = "palm"
+  if ranges == "terminal":
+    cfg.randomization.initial = cfg.randomization.ranges_at(1.0)
+  oracle_cfg = OracleCfg()
+  hold_s = cfg.rewards.hold_s
+  script_s = oracle_cfg.approach_s + oracle_cfg.descend_s + oracle_cfg.close_s + oracle_cfg.lift_s
+  seconds = seconds if seconds is not None else script_s + hold_s + 1.0
+  names = [obj.name for obj in load_objects(cfg.objects)]
+  env = make_env(name, num_envs, cfg=cfg, seed=seed)
+  env.reset()
+  oracle = GraspOracle(env, cfg.table.goal, oracle_cfg)
+  steps = round(seconds / env.step_dt)
+  held = torch.zeros(num_envs)  # [N] float32 seconds at the goal, this stay
+  first = torch.full((num_envs,), -1.0)  # [N] float32 when the first held success completed [s]
+  env_successes = torch.zeros(num_envs, dtype=torch.long)  # [N] int64 the env's own held-success resets
+  start = time.perf_counter()
+  for step in range(steps):
+    _, _, _, _, extras = env.step(oracle())
+    at_goal = extras["success"].cpu()
+    held = torch.where(at_goal, held + env.step_dt, torch.zeros_like(held))
+    done = (held >= hold_s - 0.5 * env.step_dt) & (first < 0)
+    first[done] = (step + 1) * env.step_dt
+    env_successes += extras["episode"]["success"].cpu().long()
+  elapsed = time.perf_counter() - start
+  objects = env.object_index.cpu().tolist()
+  families = defaultdict(list)
+  for world, obj in enumerate(objects):
+    families[names[obj].split("_", 1)[1] if "_" in names[obj] else names[obj]].append(bool(first[world] >= 0))
+  return {"ranges": ranges, "success": float((first >= 0).float().mean()), "families": families,
+          "env_success": float((env_successes > 0).float().mean()), "steps": steps, "elapsed_s": elapsed,
+          "time_to_success": first[first >= 0].tolist(), "failed": [names[o] for w, o in enumerate(objects)
+                                                                     if first[w] < 0]}
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--num-envs", type=int, default=140, help="worlds, one per object (140: the whole set)")
+  parser.add_argument("--ranges", nargs="+", choices=("initial", "terminal"), default=["initial", "terminal"])
+  parser.add_argument("--seconds", type=float, default=None,
+                      help="episode seconds to run (default: the script's duration + hold_s + 1 s)")
+  parser.add_argument("--seed", type=int, default=0)
+  args = parser.parse_args()
+  if args.num_envs < 1:
+    raise SystemExit(f"--num-envs {args.num_envs}: must be >= 1")
+  print(f"[grasp_oracle] {args.num_envs} worlds, CPU, {platform.processor() or platform.machine()}")
+  for ranges in args.ranges:
+    r = run(args.num_envs, ranges, args.seconds, args.seed)
+    times = sorted(r["time_to_success"])
+    median = f"{times[len(times) // 2]:.2f} s" if times else "-"
+    print(f"\n{ranges} DR ranges: success {r['success']:.3f} ({round(r['success'] * args.num_envs)}/{args.num_envs})"
+          f", env-reported held successes {r['env_success']:.3f}, median time to a held success {median}, "
+          f"{r['steps']} steps in {r['elapsed_s']:.0f} s")
+    print(f"  {'family':<10} {'success':>8} {'worlds':>7}")
+    for family, wins in sorted(r["families"].items()):
+      print(f"  {family:<10} {sum(wins) / len(wins):>8.3f} {len(wins):>7}")
+    print(f"  failed: {', '.join(r['failed']) or '-'}")
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,189 @@
+"""A scripted grasp through the task's own 11-D palm action space, from privileged state.
+
+It shows that the task can be solved through its actions: shape the hand as a claw (fingers and thumb
+pointing down on either side), move it above the object, descend until the fingertips are just above the
+table, close the synergies (fingers and thumb squeeze the object from opposite sides along the finger
+direction), carry the object to the goal and hold it there. It reads the object's pose and its collision mesh from the simulator (the shape's vertices in
+the world give its bottom, top, centre and long horizontal axis) and turns each desired palm pose into
+the action that commands it, inverting the action's boxes. Each world's script runs on its own episode
+clock, so a world that resets (time-out, object out, held success) starts over.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from disagg.tasks.grasp import mdp
+from disagg.tasks.grasp.actions import SYNERGY_NAMES, PalmSynergyAction
+
+
+@dataclass
+class OracleCfg:
+  """Timing and geometry of the scripted grasp."""
+
+  approach_s: float = 1.2
+  """Time to move the open hand above the object [s]."""
+  descend_s: float = 1.0
+  """Time to lower the open hand onto the object [s]."""
+  close_s: float = 1.0
+  """Time to close the fingers before lifting [s]."""
+  lift_s: float = 2.0
+  """Time to carry the object to the goal; then the hand holds still [s]."""
+  approach_height: float = 0.12
+  """Height of the palm above its grasp height while approaching [m]."""
+  palm_height: float = 0.115
+  """Palm origin above the object's bottom at the grasp: the claw's tips just clear the table [m]."""
+  close_descent: float = 0.03
+  """How far the palm sinks while the claw closes, so the tips stay low as they curl [m]."""
+  palm_thickness: float = 0.03
+  """Distance from the palm frame's origin down to the palm's surface when facing down [m]."""
+  top_gap: float = 0.01
+  """Least gap between the palm surface and the object's top at the grasp (tall objects) [m]."""
+  finger_offset: float = 0.03
+  """How far from the knuckles toward the fingertips the object's centre sits at the grasp: midway
+  between the claw's fingertips and thumb tip [m]."""
+  round_below: float = 0.2
+  """Objects whose horizontal spread is rounder than this ((l1 - l2) / (l1 + l2) of its covariance) are
+  grasped at zero yaw: their long axis is noise."""
+  open_hand: tuple[float, float, float, float, float] = (-0.5, 0.0, 0.0, 0.25, 1.0)
+  """Synergy actions of the open claw ([-1, 1], `SYNERGY_NAMES` order): fingertips 12 cm from the thumb."""
+  closed_hand: tuple[float, float, float, float, float] = (0.5, -0.25, 0.0, -0.25, -0.5)
+  """Synergy actions of the closed claw: fingertips past the thumb tip, which stays low."""
+
+  def __post_init__(self) -> None:
+    for name in ("approach_s", "descend_s", "close_s", "lift_s"):
+      if getattr(self, name) <= 0:
+        raise ValueError(f"OracleCfg.{name} {getattr(self, name)}: must be > 0")
+    for name in ("open_hand", "closed_hand"):
+      values = getattr(self, name)
+      if len(values) != len(SYNERGY_NAMES) or any(abs(v) > 1 for v in values):
+        raise ValueError(f"OracleCfg.{name} {values}: needs {len(SYNERGY_NAMES)} values in [-1, 1]")
+
+
+class GraspOracle:
+  """Actions [N, 11] for every world of a palm-action grasp env, one call per step."""
+
+  def __init__(self, env, goal: tuple[float, float, float], cfg: OracleCfg | None = None) -> None:
+    self.env, self.cfg = env, cfg or OracleCfg()
+    term = env.action_manager.get_term("arm_hand")
+    if not isinstance(term, PalmSynergyAction):
+      raise ValueError("the grasp oracle acts through the palm action space: use --action palm")
+    self.term, dev, n = term, env.device, env.num_envs
+    palm = term.cfg.palm
+    self._pos_lo, self._pos_hi = torch.tensor(palm.pos_lo, device=dev), torch.tensor(palm.pos_hi, device=dev)
+    self._euler_lo = torch.tensor(palm.euler_lo, device=dev)
+    self._euler_hi = torch.tensor(palm.euler_hi, device=dev)
+    self._open = torch.tensor(self.cfg.open_hand, device=dev).expand(n, -1)
+    self._closed = torch.tensor(self.cfg.closed_hand, device=dev).expand(n, -1)
+    self._vertices, self._geoms, self._valid = self._object_vertices()
+    c = self.cfg
+    self._t_descend, self._t_close = c.approach_s, c.approach_s + c.descend_s
+    self._t_lift = self._t_close + c.close_s
+    self._goal = torch.tensor(goal, device=dev)
+    self._grasp_pos = torch.zeros(n, 3, device=dev)  # [N, 3] float32 palm target at the grasp, env frame
+    self._grasp_top = torch.zeros(n, device=dev)  # [N] float32 object top at the grasp
+    self._lift_palm = torch.zeros(n, 3, device=dev)  # [N, 3] float32 palm where the lift starts
+    self._lift_obj = torch.zeros(n, 3, device=dev)  # [N, 3] float32 object centre where the lift starts
+    self._lifting = torch.zeros(n, dtype=torch.bool, device=dev)  # [N] the lift's start is frozen
+    self._yaw = torch.zeros(n, device=dev)  # [N] float32 hand yaw, chosen while approaching
+    self._closing = torch.zeros(n, dtype=torch.bool, device=dev)  # [N] the grasp pose is frozen
+
+  def _object_vertices(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each world's object mesh vertices in their geoms' frames [N, V, 3], the geom of each [N, V],
+    and which entries are real [N, V] (worlds hold meshes of different sizes)."""
+    env = self.env
+    mj = env.sim.mj_model
+    geom_ids = env.scene["object"].indexing.geom_ids.tolist()
+    dataid = env.sim.model.geom_dataid[:, geom_ids].cpu()  # [N, G] int mesh id per world
+    rows = []
+    for world in range(env.num_envs):
+      verts, owners = [], []
+      for k, gid in enumerate(geom_ids):
+        mesh = int(dataid[world, k])
+        if mesh < 0 or mj.geom_contype[gid] == 0 and mj.geom_conaffinity[gid] == 0:
+          continue
+        adr, num = mj.mesh_vertadr[mesh], mj.mesh_vertnum[mesh]
+        verts.append(torch.from_numpy(mj.mesh_vert[adr:adr + num].copy()))
+        owners.append(torch.full((num,), gid, dtype=torch.long))
+      rows.append((torch.cat(verts), torch.cat(owners)))
+    width = max(len(v) for v, _ in rows)
+    vertices = torch.zeros(env.num_envs, width, 3)
+    geoms = torch.full((env.num_envs, width), geom_ids[0], dtype=torch.long)
+    valid = torch.zeros(env.num_envs, width, dtype=torch.bool)
+    for world, (v, g) in enumerate(rows):
+      vertices[world, :len(v)], geoms[world, :len(v)], valid[world, :len(v)] = v, g, True
+    dev = env.device
+    return vertices.to(dev), geoms.to(dev), valid.to(dev)
+
+  def _object_shape(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The object's bounding-box centre [N, 3], bottom and top heights [N] (env frame) and the hand yaw [N]
+    that lays the knuckle line along its long horizontal axis."""
+    data = self.env.sim.data
+    pos = data.geom_xpos.gather(1, self._geoms.unsqueeze(-1).expand(-1, -1, 3))  # [N, V, 3]
+    rot = data.geom_xmat.gather(1, self._geoms.view(*self._geoms.shape, 1, 1).expand(-1, -1, 3, 3))
+    world = pos + (rot @ self._vertices.unsqueeze(-1)).squeeze(-1)  # [N, V, 3] float32
+    world = world - self.env.scene.env_origins.unsqueeze(1)
+    big = torch.finfo(world.dtype).max
+    lo = torch.where(self._valid.unsqueeze(-1), world, big).amin(dim=1)
+    hi = torch.where(self._valid.unsqueeze(-1), world, -big).amax(dim=1)
+    centre = 0.5 * (lo + hi)
+    xy = torch.where(self._valid.unsqueeze(-1), world[..., :2] - centre[:, None, :2], 0.0)
+    cov = xy.transpose(1, 2) @ xy  # [N, 2, 2] horizontal spread
+    yaw = 0.5 * torch.atan2(2 * cov[:, 0, 1], cov[:, 0, 0] - cov[:, 1, 1])  # long axis, in (-pi/2, pi/2]
+    spread = torch.hypot(cov[:, 0, 0] - cov[:, 1, 1], 2 * cov[:, 0, 1]) / (cov[:, 0, 0] + cov[:, 1, 1])
+    # The claw squeezes along the finger direction: lay the knuckle line (the hand's y) along the long axis.
+    hand_yaw = torch.remainder(yaw, math.pi) - math.pi / 2
+    return centre, lo[:, 2], hi[:, 2], torch.where(spread < self.cfg.round_below, 0.0, hand_yaw)
+
+  def _pose_action(self, pos: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """[N, 6] the action commanding palm position `pos` (env frame), palm down, turned by `yaw` about z."""
+    zeros = torch.zeros_like(yaw)
+    euler = torch.stack([zeros, zeros, yaw], dim=-1)
+    unbox = lambda x, lo, hi: (2 * (x - lo) / (hi - lo) - 1).clamp(-1.0, 1.0)  # noqa: E731
+    return torch.cat([unbox(pos, self._pos_lo, self._pos_hi), unbox(euler, self._euler_lo, self._euler_hi)], -1)
+
+  def _palm_over(self, centre: torch.Tensor, bottom: torch.Tensor, top: torch.Tensor,
+                 yaw: torch.Tensor) -> torch.Tensor:
+    """[N, 3] palm origin for the grasp: the object's centre `finger_offset` out along the fingers,
+    the claw's tips just above the table (or the palm just above a tall object's top)."""
+    c = self.cfg
+    # At zero yaw the fingers point toward -x (the robot): the wrist side is +x.
+    wrist = torch.stack([torch.cos(yaw), torch.sin(yaw)], dim=-1)
+    z = torch.maximum(bottom + c.palm_height, top + c.palm_thickness + c.top_gap)
+    return torch.cat([centre[:, :2] + wrist * c.finger_offset, z.unsqueeze(-1)], dim=-1)
+
+  def _latch(self, flag: torch.Tensor, due: torch.Tensor) -> torch.Tensor:
+    """[N] bool: worlds where `due` just became true (`flag` remembers; a world whose clock restarted forgets)."""
+    fresh = due & ~flag
+    flag.copy_(due & (flag | fresh))
+    return fresh
+
+  @torch.no_grad()
+  def __call__(self) -> torch.Tensor:
+    env, c = self.env, self.cfg
+    t = env.episode_length_buf.float() * env.step_dt  # [N] each world's episode clock
+    centre, bottom, top, yaw = self._object_shape()
+    self._yaw = torch.where(t < self._t_descend, yaw, self._yaw)  # turn while approaching, then keep still
+    grasp = self._palm_over(centre, bottom, top, self._yaw)
+    # The grasp pose freezes when the claw starts closing, the lift's start when the lift starts.
+    frozen = self._latch(self._closing, t >= self._t_close)
+    self._grasp_pos[frozen], self._grasp_top[frozen] = grasp[frozen], top[frozen]
+    palm = mdp.hand_points(env)[:, 0]  # [N, 3] float32 env frame
+    lifting = self._latch(self._lifting, t >= self._t_lift)
+    self._lift_palm[lifting], self._lift_obj[lifting] = palm[lifting], centre[lifting]
+    above = grasp + torch.tensor([0.0, 0.0, c.approach_height], device=env.device)
+    descend = ((t - self._t_descend) / c.descend_s).clamp(0.0, 1.0).unsqueeze(-1)
+    sink = ((t - self._t_close) / c.close_s).clamp(0.0, 1.0)
+    sunk = self._grasp_pos.clone()
+    sunk[:, 2] = torch.maximum(sunk[:, 2] - sink * c.close_descent, self._grasp_top + c.palm_thickness + c.top_gap)
+    # Carry the object to the goal, then servo the palm on the object's error from the goal.
+    carry = ((t - self._t_lift) / c.lift_s).clamp(0.0, 1.0).unsqueeze(-1)
+    carried = self._lift_palm + carry * (self._goal - self._lift_obj)
+    lifted = torch.where(carry < 1.0, carried, palm + (self._goal - centre))
+    pos = torch.where((t < self._t_close).unsqueeze(-1), above + descend * (grasp - above),
+                      torch.where((t < self._t_lift).unsqueeze(-1), sunk, lifted))
+    hand = torch.where((t < self._t_close).unsqueeze(-1), self._open, self._closed)
+    return torch.cat([self._pose_action(pos, self._yaw), hand], dim=-1)
