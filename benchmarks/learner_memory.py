@@ -2,8 +2,8 @@
 
 What is reported is a peak, never a count of saved tensors: one PPO mini-batch (gather its sequences, then
 forward and backward of the paper's CNN-LSTM over its L x B frames) on top of the storage. On CUDA it is
-`torch.cuda.max_memory_allocated` above what is allocated before the step. On CPU each layout and
-resolution runs in a fresh process that reads, per step, its peak resident memory (VmHWM, reset just
+`torch.cuda.max_memory_allocated` above what is allocated before the step. On CPU each setting (layout,
+resolution, mini-batch size) runs in a fresh process that reads its peak resident memory (VmHWM, reset just
 before the step through /proc/self/clear_refs) above its resident memory just before; glibc unmaps freed
 blocks at once there (a fixed mmap threshold), so resident memory follows what is alive. A mini-batch's
 per-env cost is the slope over two mini-batch sizes (weights, gradients, allocator pools and the live
@@ -178,31 +178,26 @@ def _cuda_peak(learner: _Learner, b: int) -> tuple[int, int]:
 
 
 def _run(layout: str, resolution: str, envs: int, lean: bool, device: str, encoder_chunk: int | None,
-         horizon: int, num_minibatches: int, method: str,
-         steps: list[tuple[int, int | None]] | None = None) -> list[dict]:
-  """This process's measurements of one setting: a mini-batch of envs / num_minibatches envs, or each of
-  `steps` (mini-batch envs, encoder chunk) in turn, each peak from its own baseline."""
+         horizon: int, num_minibatches: int, method: str) -> dict:
+  """This process's measurement of one setting: a mini-batch of envs / num_minibatches envs."""
   learner = _Learner(layout, resolution, envs, lean, encoder_chunk, horizon, device)
   learner.warm_up()
-  model = learner.policy.encoders["depth"].cfg
-  out = []
-  for b, chunk in steps or [(max(envs // num_minibatches, 1), model.encoder_chunk)]:
-    model.encoder_chunk = model.encoder_chunk if chunk is None else chunk
-    row = {"layout": layout, "resolution": resolution, "envs": envs, "minibatch_envs": b, "lean": lean,
-           "encoder_chunk": model.encoder_chunk, "device": device, "storage_bytes": learner.storage_bytes()}
-    if torch.device(device).type == "cuda":
-      row["minibatch_peak_bytes"], row["peak_bytes"] = _cuda_peak(learner, b)
-      row["method"] = "cuda max_memory_allocated"
-    else:
-      row["minibatch_peak_bytes"] = _profiler_peak(learner, b) if method == "profiler" else _cpu_peak(learner, b)
-      row["peak_bytes"] = row["storage_bytes"] + row["minibatch_peak_bytes"]
-      row["method"] = "torch.profiler live tensors" if method == "profiler" else "peak RSS"
-    row["peak_bytes_per_env"] = row["peak_bytes"] / envs
-    out.append(row)
+  b = max(envs // num_minibatches, 1)
+  out = {"layout": layout, "resolution": resolution, "envs": envs, "minibatch_envs": b, "lean": lean,
+         "encoder_chunk": learner.policy.encoders["depth"].cfg.encoder_chunk, "device": device,
+         "storage_bytes": learner.storage_bytes()}
+  if torch.device(device).type == "cuda":
+    out["minibatch_peak_bytes"], out["peak_bytes"] = _cuda_peak(learner, b)
+    out["method"] = "cuda max_memory_allocated"
+  else:
+    out["minibatch_peak_bytes"] = _profiler_peak(learner, b) if method == "profiler" else _cpu_peak(learner, b)
+    out["peak_bytes"] = out["storage_bytes"] + out["minibatch_peak_bytes"]
+    out["method"] = "torch.profiler live tensors, fresh process" if method == "profiler" else "peak RSS, fresh process"
+  out["peak_bytes_per_env"] = out["peak_bytes"] / envs
   return out
 
 
-def _measure(**args) -> list[dict]:
+def _measure(**args) -> dict:
   """`_run` in this process on CUDA, in a fresh one on CPU."""
   if torch.device(args["device"]).type == "cuda":
     out = _run(**args)
@@ -237,19 +232,20 @@ def measure(resolution: str, envs: int, lean: bool, device: str = "cpu", layout:
   if envs < 1:
     raise ValueError(f"envs {envs}: must be >= 1")
   return _measure(layout=layout, resolution=resolution, envs=envs, lean=lean, device=device,
-                  encoder_chunk=encoder_chunk, horizon=horizon, num_minibatches=num_minibatches, method=method)[0]
+                  encoder_chunk=encoder_chunk, horizon=horizon, num_minibatches=num_minibatches, method=method)
 
 
 def per_env(resolution: str, layout: str, lean: bool, args, method: str = "rss",
             default_chunk: bool = False) -> dict[str, float]:
-  """Storage per env, the mini-batch's slope (per mini-batch env) and intercept over `args.sizes`, from one
-  process; `default_chunk`: also the small mini-batch with the model's default chunk ('default')."""
+  """Storage per env, the mini-batch's slope (per mini-batch env) and intercept over `args.sizes`, each size
+  in its own process (in one, the first step's lasting allocations, e.g. oneDNN's scratchpads, would be
+  missing from the second's); `default_chunk`: also the small size with the model's default chunk."""
   small, large = args.sizes
   chunk = args.encoder_chunk if lean else None
-  steps = [(small, chunk), (large, chunk)] + ([(small, ModelCfg.encoder_chunk)] if default_chunk else [])
-  rows = _measure(layout=layout, resolution=resolution, envs=large * args.num_minibatches, lean=lean,
-                  device=args.device, encoder_chunk=chunk, horizon=args.horizon,
-                  num_minibatches=args.num_minibatches, method=method, steps=steps)
+  runs = [(small, chunk), (large, chunk)] + ([(small, ModelCfg.encoder_chunk)] if default_chunk else [])
+  rows = [_measure(layout=layout, resolution=resolution, envs=b * args.num_minibatches, lean=lean,
+                   device=args.device, encoder_chunk=c, horizon=args.horizon, num_minibatches=args.num_minibatches,
+                   method=method) for b, c in runs]
   peaks = [r["minibatch_peak_bytes"] for r in rows]
   slope = (peaks[1] - peaks[0]) / (large - small)
   storage = rows[0]["storage_bytes"] / rows[0]["envs"]
@@ -260,26 +256,7 @@ def per_env(resolution: str, layout: str, lean: bool, args, method: str = "rss",
   return out
 
 
-def main() -> None:
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--device", default="cpu")
-  parser.add_argument("--sizes", type=int, nargs=2, default=(16, 32), help="mini-batch envs of the slope")
-  parser.add_argument("--num-minibatches", type=int, default=PPOCfg.num_minibatches)
-  parser.add_argument("--horizon", type=int, default=PPOCfg.horizon)
-  parser.add_argument("--encoder-chunk", type=int, default=2,
-                      help="frames per recompute chunk of the table's lean path")
-  parser.add_argument("--resolutions", nargs="+", default=list(RESOLUTIONS), choices=list(RESOLUTIONS))
-  parser.add_argument("--check", action="store_true", help="also the goal ratio from torch.profiler's live tensors")
-  parser.add_argument("--child", help=argparse.SUPPRESS)
-  args = parser.parse_args()
-  if args.child:
-    print(json.dumps(_run(**json.loads(args.child))))
-    return
-  if not 1 <= args.sizes[0] < args.sizes[1]:
-    raise ValueError(f"--sizes {args.sizes[0]} {args.sizes[1]}: need 1 <= small < large")
-  args.device = "cuda:0" if args.device == "cuda" else args.device
-  cuda = args.device.startswith("cuda")
-  method = "max_memory_allocated" if cuda else "peak RSS above the step's baseline, a fresh process per layout"
+def table(args, method: str) -> None:
   print(f"learner MiB per env on {args.device} ({method}; slope over mini-batches of {args.sizes[0]} and "
         f"{args.sizes[1]} envs): storage / N + mini-batch peak slope / {args.num_minibatches} (N envs in "
         f"{args.num_minibatches} mini-batches); paper depth model, horizon {args.horizon}; lean = encoder "
@@ -298,6 +275,30 @@ def main() -> None:
           f"{peers['minibatch'] / MIB:.3f} | {peers['total'] / MIB:.3f} | {lean['total'] / peers['total']:.3f} | "
           f"{full['total'] / peers['total']:.3f} | {lean['fixed'] / MIB:.0f}, {full['fixed'] / MIB:.0f}, "
           f"{peers['fixed'] / MIB:.0f} | {lean['default_fixed'] / MIB:.0f} |", flush=True)
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--device", default="cpu")
+  parser.add_argument("--sizes", type=int, nargs=2, default=(16, 32), help="mini-batch envs of the slope")
+  parser.add_argument("--num-minibatches", type=int, default=PPOCfg.num_minibatches)
+  parser.add_argument("--horizon", type=int, default=PPOCfg.horizon)
+  parser.add_argument("--encoder-chunk", type=int, default=2,
+                      help="frames per recompute chunk of the table's lean path")
+  parser.add_argument("--resolutions", nargs="+", default=list(RESOLUTIONS), choices=list(RESOLUTIONS))
+  parser.add_argument("--check", action="store_true", help="also the goal ratio from torch.profiler's live tensors")
+  parser.add_argument("--no-table", action="store_true", help="skip the peak-RSS table (with --check: only the check)")
+  parser.add_argument("--child", help=argparse.SUPPRESS)
+  args = parser.parse_args()
+  if args.child:
+    print(json.dumps(_run(**json.loads(args.child))))
+    return
+  if not 1 <= args.sizes[0] < args.sizes[1]:
+    raise ValueError(f"--sizes {args.sizes[0]} {args.sizes[1]}: need 1 <= small < large")
+  args.device = "cuda:0" if args.device == "cuda" else args.device
+  cuda = args.device.startswith("cuda")
+  if not args.no_table:
+    table(args, "max_memory_allocated" if cuda else "peak RSS above the step's baseline, a fresh process per setting")
   if args.check and not cuda:
     print("\nsecond method: peak of live tensor bytes during the step (torch.profiler's allocation timeline), "
           "same slope, MiB per env")
