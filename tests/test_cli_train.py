@@ -67,12 +67,12 @@ def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path):
   log_dir = tmp_path / "interrupted"
   cmd = [sys.executable, "-m", "disagg.cli", "train", "--task", "Disagg-Toy-Memory", "--num-envs", "32",
          "--iterations", "100000", "--device", "cpu", "--log-dir", str(log_dir),
-         "--learner.model.actor-rnn-hidden", "32", "--learner.model.critic-rnn-hidden", "32"]
+         "--learner.model.actor-rnn-hidden", "32", "--learner.model.critic-rnn-hidden", "32",
+         "--learner.save-interval", "1"]
   proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-  deadline = time.time() + 120
-  while not list(log_dir.glob("events.out.tfevents.*")) and time.time() < deadline:
+  deadline = time.time() + 240
+  while not (log_dir / "model_1.pt").exists() and time.time() < deadline:  # an iteration has run
     time.sleep(0.5)
-  time.sleep(3.0)  # let a few iterations run
   proc.send_signal(signal.SIGINT)
   _, err = proc.communicate(timeout=60)
   assert proc.returncode == 130, err[-2000:]
