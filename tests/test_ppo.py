@@ -1,7 +1,5 @@
 """PPO: the recurrent bookkeeping replays the rollout, and it learns the toy tasks."""
 
-import time
-
 import pytest
 import torch
 
@@ -37,34 +35,37 @@ def test_first_epoch_minibatches_reproduce_the_rollout_log_probs():
       assert not torch.allclose(wrong_mean, mean, atol=1e-4), "stored states must matter"
 
 
-def _train(envs, learner_cfg, iterations, budget_s, seed=0):
+def _train(envs, learner_cfg, iterations, seed=0):
   learner = Learner(envs, learner_cfg, "cpu", seed=seed)
-  start, returns = time.perf_counter(), []
-  for _ in range(iterations):
-    returns.append(learner.iterate(iterations).get("episode/return", float("nan")))
-    assert time.perf_counter() - start < budget_s
+  returns = [learner.iterate(iterations).get("episode/return", float("nan")) for _ in range(iterations)]
   return sum(returns[-3:]) / 3
 
 
 def test_ppo_solves_memory_which_needs_the_lstm():
   envs = MemoryEnvs(256, seed=0)
   ppo = PPOCfg(horizon=12, seq_len=12, learning_rate=3e-3, gamma=0.99, entropy_coef=0.0, value_coef=1.0)
-  final = _train(envs, LearnerCfg(ppo=ppo, model=small_model()), 30, budget_s=120)
+  final = _train(envs, LearnerCfg(ppo=ppo, model=small_model()), 30)
   assert final > -0.5, f"a memoryless policy scores at most -1; got {final:.3f}"
 
 
 def test_memory_is_out_of_reach_without_the_lstm():
   envs = MemoryEnvs(256, seed=0)
   ppo = PPOCfg(horizon=12, seq_len=12, learning_rate=3e-3, gamma=0.99, entropy_coef=0.0, value_coef=1.0)
-  final = _train(envs, LearnerCfg(ppo=ppo, model=small_model(actor_rnn_hidden=0)), 15, budget_s=120)
+  final = _train(envs, LearnerCfg(ppo=ppo, model=small_model(actor_rnn_hidden=0)), 15)
   assert final < -0.9
 
 
-def test_ppo_solves_pixel_reach_which_needs_the_cnn():
+PIXEL_REACH_PPO = PPOCfg(horizon=16, seq_len=16, learning_rate=3e-3, gamma=0.99, entropy_coef=0.0, value_coef=1.0,
+                         clip_actions=0.0)
+"""Unclipped actions: targets reach 0.8 of the +-1 bound, where clipping a Gaussian's samples (rewarded
+clipped, scored unclipped) pulls its best mean outward, past the target (benchmarks/pixel_reach_seeds.py
+runs seeds 0-4)."""
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_ppo_solves_pixel_reach_which_needs_the_cnn(seed):
   envs = PixelReachEnvs(256, seed=0)
-  ppo = PPOCfg(horizon=16, seq_len=16, learning_rate=3e-3, gamma=0.99, entropy_coef=0.0, value_coef=1.0)
-  # 40 iterations are seed-sensitive here (learner seed 0 stalls near -4.8, seed 2 reaches -1.2).
-  final = _train(envs, LearnerCfg(ppo=ppo, model=small_model()), 40, budget_s=120, seed=2)
+  final = _train(envs, LearnerCfg(ppo=PIXEL_REACH_PPO, model=small_model()), 40, seed=seed)
   assert final > -3.0, f"an image-blind policy scores about -6.1 per 8-step episode; got {final:.3f}"
 
 

@@ -64,15 +64,18 @@ class _ToyEnvs(EnvGroup):
     reward = self._reward(actions.to(self.device))
     self.t += 1
     self.ret += reward
-    truncated = self.t >= self.episode_length
+    # The fixed length is the task's own horizon (nothing follows it), so the last step is terminal, not a
+    # time-out: a time-out would bootstrap an infinite tail from the last state's value, which a critic
+    # that does not see the time step (PixelReach) must then fit at ~1 / (1 - gamma) times a step's reward.
+    terminated = self.t >= self.episode_length
     episode_return, episode_length = self.ret.clone(), self.t.clone()
-    self.t[truncated] = 0
-    self.ret[truncated] = 0.0
-    self._new_episodes(truncated)
-    terminated = torch.zeros_like(truncated)
+    self.t[terminated] = 0
+    self.ret[terminated] = 0.0
+    self._new_episodes(terminated)
+    truncated = torch.zeros_like(terminated)
     return StepBatch(obs=self._observe(), reward=reward, terminated=terminated, truncated=truncated,
                      episode_return=episode_return, episode_length=episode_length,
-                     episode_success=torch.zeros_like(truncated))
+                     episode_success=torch.zeros_like(terminated))
 
   STATE = ("t", "ret")
   """Attributes that change while the envs run (with the generator: all a checkpoint needs)."""
