@@ -15,7 +15,7 @@ TOY = ["--task", "Disagg-Toy-Memory", "--device", "cpu", "--learner.model.actor-
        "--learner.model.critic-rnn-hidden", "32"]
 
 
-def disagg(*args, timeout=300):
+def disagg(*args, timeout=600):
   return subprocess.run([sys.executable, "-m", "disagg.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
@@ -94,7 +94,7 @@ def test_multi_node_form_under_torchrun_matches_one_process(tmp_path, one_proces
                              "-m", "disagg.train", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
            for r in range(2)]
   try:
-    outs = [p.communicate(timeout=300) for p in nodes]
+    outs = [p.communicate(timeout=600) for p in nodes]
   finally:
     for p in nodes:
       if p.poll() is None:

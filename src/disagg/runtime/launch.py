@@ -19,7 +19,7 @@ import time
 
 import torch
 
-from disagg.rl.faults import STOP_SIGNALS
+from disagg.rl.faults import STOP_SIGNALS, Interrupted
 from disagg.runtime.topology import backend, describe, layout
 
 POLL_S = 0.2
@@ -32,13 +32,8 @@ def free_port() -> int:
     return s.getsockname()[1]
 
 
-class _Signalled(Exception):
-  def __init__(self, signum: int) -> None:
-    self.signum = signum
-
-
-def _raise_signalled(signum: int, frame) -> None:
-  raise _Signalled(signum)
+def _interrupt(signum: int, frame) -> None:
+  raise Interrupted(signum)
 
 
 def _stop(procs: list[subprocess.Popen], grace: float) -> None:
@@ -48,7 +43,7 @@ def _stop(procs: list[subprocess.Popen], grace: float) -> None:
   try:
     while any(p.poll() is None for p in procs) and time.monotonic() < deadline:
       time.sleep(POLL_S)
-  except _Signalled:
+  except Interrupted:
     pass
   finally:
     for p in procs:
@@ -70,7 +65,7 @@ def launch_local(argv: list[str], cfg) -> int:
   base = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "WORLD_SIZE": str(world),
           "LOCAL_WORLD_SIZE": str(world)}
   cmd = [sys.executable, "-m", "disagg.cli", "train", *argv]
-  previous = {s: signal.signal(s, _raise_signalled) for s in STOP_SIGNALS}
+  previous = {s: signal.signal(s, _interrupt) for s in STOP_SIGNALS}
   grace = topo.step_timeout + 30.0
   procs: list[subprocess.Popen] = []
   try:
@@ -85,13 +80,13 @@ def launch_local(argv: list[str], cfg) -> int:
           _stop(procs, grace)
           break
         time.sleep(POLL_S)
-    except _Signalled as stop:
+    except Interrupted as stop:
       learners = range(0, world, topo.sims + 1)  # the sims stop when their learner says so
       for r in learners:
         if r < len(procs) and procs[r].poll() is None:
           procs[r].send_signal(stop.signum)
       _stop(procs, grace)
-      return 128 + stop.signum
+      return stop.exit_code
   finally:
     for s, handler in previous.items():
       signal.signal(s, handler)
