@@ -21,7 +21,7 @@ The slope sees the per-env part only where it outgrows the live chunk, which at 
 chunk of a few frames: the table's lean path recomputes `--encoder-chunk` frames at a time (the per-env
 slope does not depend on it) and prints what the model's default chunk adds as a fixed cost.
 
-  python benchmarks/learner_memory.py                   # CPU table, a few minutes on 2 cores
+  python benchmarks/learner_memory.py                   # CPU table: 21 processes of one mini-batch each
   python benchmarks/learner_memory.py --check           # + the goal ratio by a second method (torch.profiler)
   python benchmarks/learner_memory.py --device cuda     # the table with max_memory_allocated
 
