@@ -36,6 +36,7 @@ import json
 import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
@@ -197,13 +198,15 @@ def _run(layout: str, resolution: str, envs: int, lean: bool, device: str, encod
   return out
 
 
-def _measure(**args) -> dict:
-  """`_run` in this process on CUDA, in a fresh one on CPU."""
+def _measure(threads: int | None = None, **args) -> dict:
+  """`_run` in this process on CUDA, in a fresh one on CPU (with `threads` intra-op threads if given)."""
   if torch.device(args["device"]).type == "cuda":
     out = _run(**args)
     torch.cuda.empty_cache()
     return out
   env = os.environ | {"MALLOC_MMAP_THRESHOLD_": str(MMAP_THRESHOLD)}
+  if threads is not None:
+    env |= {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
   done = subprocess.run([sys.executable, __file__, "--child", json.dumps(args)], env=env, capture_output=True,
                         text=True)
   if done.returncode != 0:
@@ -243,9 +246,12 @@ def per_env(resolution: str, layout: str, lean: bool, args, method: str = "rss",
   small, large = args.sizes
   chunk = args.encoder_chunk if lean else None
   runs = [(small, chunk), (large, chunk)] + ([(small, ModelCfg.encoder_chunk)] if default_chunk else [])
-  rows = [_measure(layout=layout, resolution=resolution, envs=b * args.num_minibatches, lean=lean,
-                   device=args.device, encoder_chunk=c, horizon=args.horizon, num_minibatches=args.num_minibatches,
-                   method=method) for b, c in runs]
+  threads = max(1, (os.cpu_count() or 1) // args.jobs)
+  with ThreadPoolExecutor(args.jobs) as pool:
+    rows = list(pool.map(lambda run: _measure(
+      threads, layout=layout, resolution=resolution, envs=run[0] * args.num_minibatches, lean=lean,
+      device=args.device, encoder_chunk=run[1], horizon=args.horizon, num_minibatches=args.num_minibatches,
+      method=method), runs))
   peaks = [r["minibatch_peak_bytes"] for r in rows]
   slope = (peaks[1] - peaks[0]) / (large - small)
   storage = rows[0]["storage_bytes"] / rows[0]["envs"]
@@ -288,11 +294,15 @@ def main() -> None:
   parser.add_argument("--resolutions", nargs="+", default=list(RESOLUTIONS), choices=list(RESOLUTIONS))
   parser.add_argument("--check", action="store_true", help="also the goal ratio from torch.profiler's live tensors")
   parser.add_argument("--no-table", action="store_true", help="skip the peak-RSS table (with --check: only the check)")
+  parser.add_argument("--jobs", type=int, default=2, help="CPU settings measured at once (their processes share "
+                      "the cores; OpenMP threads spin where cores are oversubscribed)")
   parser.add_argument("--child", help=argparse.SUPPRESS)
   args = parser.parse_args()
   if args.child:
     print(json.dumps(_run(**json.loads(args.child))))
     return
+  if args.jobs < 1:
+    raise ValueError(f"--jobs {args.jobs}: must be >= 1")
   if not 1 <= args.sizes[0] < args.sizes[1]:
     raise ValueError(f"--sizes {args.sizes[0]} {args.sizes[1]}: need 1 <= small < large")
   args.device = "cuda:0" if args.device == "cuda" else args.device
