@@ -62,8 +62,11 @@ def launch_local(argv: list[str], cfg) -> int:
   print(f"[disagg] {world} ranks: {topo.learners} learner(s) x {topo.sims} sim(s), {cfg.num_envs} envs per "
         f"simulating rank, {kind}, rendezvous 127.0.0.1:{port}\n{describe(topo, cfg.num_envs, num_gpus, cfg.device)}",
         flush=True)
+  # The ranks share this machine's cores: without a split each takes them all, and on a small machine
+  # the oversubscribed ranks run many times slower (as torchrun, unless the user set OMP_NUM_THREADS).
+  threads = os.environ.get("OMP_NUM_THREADS") or str(max(1, (os.cpu_count() or 1) // world))
   base = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "WORLD_SIZE": str(world),
-          "LOCAL_WORLD_SIZE": str(world)}
+          "LOCAL_WORLD_SIZE": str(world), "OMP_NUM_THREADS": threads}
   cmd = [sys.executable, "-m", "disagg.cli", "train", *argv]
   previous = {s: signal.signal(s, _interrupt) for s in STOP_SIGNALS}
   grace = topo.step_timeout + 30.0
