@@ -28,3 +28,30 @@ def envs():
     return cache[key]
 
   return get
+
+
+@pytest.fixture
+def run_ranks(tmp_path):
+  """Run a script's text as ranks 0..n-1 of one torch.distributed job on localhost; returns their
+  (stdout, stderr) and return codes. Ranks still running after `timeout` seconds are killed."""
+  import subprocess
+  import sys
+
+  from disagg.runtime.launch import free_port
+
+  def run(text: str, ranks: int = 2, timeout: float = 120, **env: str):
+    script = tmp_path / "ranks.py"
+    script.write_text(text)
+    base = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
+            "TESTS": str(Path(__file__).resolve().parent), **env}
+    procs = [subprocess.Popen([sys.executable, str(script)], env={**base, "RANK": str(r)}, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for r in range(ranks)]
+    try:
+      outs = [p.communicate(timeout=timeout) for p in procs]
+    finally:
+      for p in procs:
+        if p.poll() is None:
+          p.kill()
+    return outs, [p.returncode for p in procs]
+
+  return run

@@ -364,19 +364,7 @@ FAULTY_SIM = textwrap.dedent("""
   ("counter", "sim rank 1: sent step 2 of phase 0, expected 1 (a message was lost or repeated)"),
   ("slow", "sim rank 1: no step message within 1 s"),
 ])
-def test_simulator_faults_reach_the_learner_naming_the_rank(tmp_path, case, named):
-  from disagg.runtime.launch import free_port
-
-  script = tmp_path / "faulty_sim.py"
-  script.write_text(FAULTY_SIM)
-  env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()), "CASE": case}
-  procs = [subprocess.Popen([sys.executable, str(script)], env={**env, "RANK": str(r)}, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True) for r in range(2)]
-  try:
-    outs = [p.communicate(timeout=120) for p in procs]
-  finally:
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
+def test_simulator_faults_reach_the_learner_naming_the_rank(run_ranks, case, named):
+  outs, _ = run_ranks(FAULTY_SIM, CASE=case)
   assert f"learner: {named}" in outs[0][0], outs[0]
   assert ("stepped 0" in outs[0][0]) == (case == "slow"), "the reset and first step have the start timeout"

@@ -262,26 +262,8 @@ dist.destroy_process_group()
 """
 
 
-def test_data_parallel_learners_log_the_statistics_of_all_their_envs(tmp_path):
+def test_data_parallel_learners_log_the_statistics_of_all_their_envs(run_ranks):
   """Two learners of 4 envs each sum their statistics through the collective: the same episode count and
   means as one learner with all 8 (learner 0 alone would count half)."""
-  import os
-  import subprocess
-  import sys
-  from pathlib import Path
-
-  from disagg.runtime.launch import free_port
-
-  script = tmp_path / "dp.py"
-  script.write_text(DATA_PARALLEL)
-  env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
-         "TESTS": str(Path(__file__).resolve().parent)}
-  procs = [subprocess.Popen([sys.executable, str(script)], env={**env, "RANK": str(r)}, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True) for r in range(2)]
-  try:
-    outs = [p.communicate(timeout=180) for p in procs]
-  finally:
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
+  outs, _ = run_ranks(DATA_PARALLEL, timeout=180)
   assert "the same statistics" in outs[0][0], outs[0][1][-3000:]

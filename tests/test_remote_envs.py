@@ -1,17 +1,14 @@
 """Simulator ranks over the wire (gloo, CPU): every StepBatch field reaches the learner, and any mjlab task
 runs as a sim rank."""
 
-import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import torch
 
 from disagg.eval.logs import read_scalars
 
-TESTS = Path(__file__).resolve().parent
 
 FIELDS = textwrap.dedent("""
   import datetime, os, sys, torch, torch.distributed as dist
@@ -40,22 +37,10 @@ FIELDS = textwrap.dedent("""
 """)
 
 
-def test_success_time_to_success_and_object_index_cross_the_wire(tmp_path):
-  from disagg.runtime.launch import free_port
-
-  script = tmp_path / "fields.py"
-  script.write_text(FIELDS)
-  env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()), "TESTS": str(TESTS)}
-  procs = [subprocess.Popen([sys.executable, str(script)], env={**env, "RANK": str(r)}, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True) for r in range(2)]
-  try:
-    outs = [p.communicate(timeout=120) for p in procs]
-  finally:
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
+def test_success_time_to_success_and_object_index_cross_the_wire(run_ranks):
+  outs, codes = run_ranks(FIELDS)
   assert "every field arrived" in outs[0][0], outs[0][1][-3000:]
-  assert all(p.returncode == 0 for p in procs), [err[-2000:] for _, err in outs]
+  assert codes == [0, 0], [err[-2000:] for _, err in outs]
 
 
 def test_an_mjlab_task_trains_on_two_simulator_ranks(tmp_path):
