@@ -77,3 +77,46 @@ def test_backward_rebuilds_one_chunk_at_a_time():
 def test_negative_chunk_is_refused():
   with pytest.raises(ValueError, match="--learner.model.encoder-chunk -1"):
     Policy(SPEC, small_model(encoder_chunk=-1), ("proprio", "depth"), ("proprio",))
+
+
+def _stepped(policy: Policy, actor_x, critic_x, state, starts):
+  """The reference: `Policy.step` one time step after another."""
+  means, values = [], []
+  for t in range(len(starts)):
+    mean, value, state = policy.step(actor_x[t], critic_x[t], state, starts[t])
+    means.append(mean)
+    values.append(value)
+  return torch.stack(means), torch.stack(values)
+
+
+def _mixed_starts() -> torch.Tensor:
+  """[L, B]: column 0 restarts mid-sequence, column 1 at its first step, column 2 twice, back to back."""
+  starts = torch.zeros(LENGTH, WIDTH, dtype=torch.bool)
+  starts[2, 0] = starts[0, 1] = starts[1, 2] = starts[2, 2] = True
+  return starts
+
+
+@pytest.mark.parametrize("pattern", ["mixed", "none", "every_step", "first_row"])
+def test_sequence_replay_equals_stepping(pattern):
+  """The update's one-call LSTM over episode segments gives the rollout's step-by-step outputs and
+  gradients, wherever episodes start (none, every step, only at the first step, anywhere)."""
+  batch = minibatch()
+  starts = {"mixed": _mixed_starts(), "none": torch.zeros(LENGTH, WIDTH, dtype=torch.bool),
+            "every_step": torch.ones(LENGTH, WIDTH, dtype=torch.bool),
+            "first_row": torch.arange(LENGTH).unsqueeze(1).expand(LENGTH, WIDTH) == 0}[pattern]
+  outputs = {}
+  for name, run in (("sequence", lambda p, *a: p.sequence(*a)), ("stepped", _stepped)):
+    torch.manual_seed(0)
+    policy = Policy(SPEC, small_model(), ("proprio", "depth"), ("proprio", "privileged"))
+    flat = {g: x.flatten(0, 1) for g, x in batch["obs"].items()}
+    actor_x = policy.actor_features(flat).view(LENGTH, WIDTH, -1)
+    critic_x = policy.critic_features(flat).view(LENGTH, WIDTH, -1)
+    mean, value = run(policy, actor_x, critic_x, batch["states"], starts)
+    (mean.square().sum() + value.sum()).backward()
+    outputs[name] = (mean, value, {n: p.grad for n, p in policy.named_parameters() if p.grad is not None})
+  (mean, value, grads), (ref_mean, ref_value, ref_grads) = outputs["sequence"], outputs["stepped"]
+  torch.testing.assert_close(mean, ref_mean)
+  torch.testing.assert_close(value, ref_value)
+  assert grads.keys() == ref_grads.keys() and any(n.startswith("actor_core.") for n in grads)
+  for name, grad in grads.items():
+    torch.testing.assert_close(grad, ref_grads[name], rtol=1e-4, atol=1e-6, msg=name)

@@ -133,7 +133,8 @@ class ImageEncoder(nn.Module):
 
 
 class RecurrentCore(nn.Module):
-  """LSTM stepped one time step at a time, state zeroed where an episode starts; identity if hidden == 0."""
+  """LSTM with its state zeroed where an episode starts; identity if hidden == 0. The rollout steps it one
+  time step at a time (`forward`); the PPO update replays whole sequences in one LSTM call (`sequence`)."""
 
   def __init__(self, in_dim: int, hidden: int, layers: int) -> None:
     super().__init__()
@@ -144,6 +145,33 @@ class RecurrentCore(nn.Module):
   def initial_state(self, n: int, device) -> State:
     shape = (self.layers, n, self.hidden) if self.lstm is not None else (0, n, 0)
     return torch.zeros(shape, device=device), torch.zeros(shape, device=device)
+
+  def sequence(self, x: torch.Tensor, state: State, starts: torch.Tensor) -> torch.Tensor:
+    """x [L, B, D] from states [layers, B, H] at its first step, starts [L, B] bool -> outputs [L, B, out],
+    equal to stepping `forward` L times. Each column is cut into its episodes' segments (a segment begins
+    where `starts` is true); the segments are packed side by side, left-aligned and zero-padded at their
+    ends, and go through the LSTM in one call, each from the given state (a column's first segment, unless
+    it starts an episode) or from zeros. Padding only follows a segment, so it never reaches its outputs.
+    Reading the segment count is one host sync per call."""
+    if self.lstm is None:
+      return x
+    length, width = starts.shape
+    steps = torch.arange(length, device=x.device).unsqueeze(1).expand(length, width)
+    cut = starts.clone()
+    cut[0] = True  # every column's first step begins its first segment
+    segment = cut.long().cumsum(0) - 1  # [L, B] the segment's number within its column
+    counts = segment[-1] + 1  # [B] segments per column
+    first = counts.cumsum(0) - counts  # [B] packed index of each column's first segment
+    packed = first.unsqueeze(0) + segment  # [L, B] packed index of each step's segment
+    begin = torch.where(cut, steps, 0).cummax(0).values  # [L, B] the step its segment begins at
+    offset = steps - begin  # [L, B] position within its segment
+    total = int(counts.sum())
+    padded = x.new_zeros(length, total, x.shape[-1]).index_put((offset, packed), x)
+    keep = (~starts[0]).to(x.dtype).view(1, -1, 1)
+    h0, c0 = (x.new_zeros(self.layers, total, self.hidden) for _ in range(2))
+    h0[:, first], c0[:, first] = state[0] * keep, state[1] * keep
+    out, _ = self.lstm(padded, (h0, c0))
+    return out[offset, packed]
 
   def forward(self, x: torch.Tensor, state: State, starts: torch.Tensor) -> tuple[torch.Tensor, State]:
     """x [N, D], starts [N] bool -> [N, out], new state."""
@@ -217,6 +245,14 @@ class Policy(nn.Module):
     mean = self.mu(self.actor_mlp(a))
     value = self.value(self.critic_mlp(c)).squeeze(-1)
     return mean, value, {"actor": actor_state, "critic": critic_state}
+
+  def sequence(self, actor_x: torch.Tensor, critic_x: torch.Tensor, state: dict[str, State],
+               starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whole sequences [L, B, ...] from their first-step states -> means [L, B, A], normalized values [L, B];
+    equal to `step` over the L steps."""
+    a = self.actor_core.sequence(actor_x, state.get("actor", _NO_STATE), starts)
+    c = self.critic_core.sequence(critic_x, state.get("critic", _NO_STATE), starts)
+    return self.mu(self.actor_mlp(a)), self.value(self.critic_mlp(c)).squeeze(-1)
 
   def act(self, obs: dict[str, torch.Tensor], state: dict[str, State], starts: torch.Tensor):
     """Rollout step: -> mean [N, A], normalized value [N], new state."""

@@ -106,13 +106,7 @@ class PPO:
     flat = {g: x.flatten(0, 1) for g, x in obs.items()}  # all L * B frames through the encoders at once
     actor_x = self.policy.actor_features(flat).view(length, width, -1)
     critic_x = self.policy.critic_features(flat).view(length, width, -1)
-    state = batch["states"]
-    means, values = [], []
-    for t in range(length):
-      mean, value, state = self.policy.step(actor_x[t], critic_x[t], state, batch["starts"][t])
-      means.append(mean)
-      values.append(value)
-    return torch.stack(means), torch.stack(values)
+    return self.policy.sequence(actor_x, critic_x, batch["states"], batch["starts"])
 
   @torch.no_grad()
   def _adapt_lr(self, kl: torch.Tensor) -> None:
