@@ -71,6 +71,11 @@ class LocalEnvs(EnvGroup):
                      truncated=truncated.bool(), episode_return=ret, episode_length=length,
                      episode_success=success.bool(), reward_terms=terms, **grasp)
 
+  def set_adr_level(self, level: int, increments: int) -> None:
+    """Forwarded to the env when it has ADR ranges (the grasp tasks); other mjlab tasks have none."""
+    if hasattr(self.env, "set_adr_level"):
+      self.env.set_adr_level(level, increments)
+
   def _reward_terms(self) -> dict[str, torch.Tensor]:
     """{term: [N] float32} this step's weighted reward of each term of mjlab's reward manager, scaled as
     mjlab scales the reward it returns (by dt when `scale_rewards_by_dt`)."""

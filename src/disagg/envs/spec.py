@@ -168,6 +168,10 @@ class EnvGroup:
     self._pending = None
     return batch
 
+  def set_adr_level(self, level: int, increments: int) -> None:
+    """Set the ADR level (level / increments of the way from the initial to the terminal ranges); a
+    no-op for tasks without randomization ranges. Groups with ranges override it."""
+
   def observation_slots(self, slots: int, device) -> dict[str, torch.Tensor] | None:
     """A group that can receive its observations straight into storage on `device` returns
     {group: [slots, blocks, block_envs, ...]} views it writes step k's observations into (slot

@@ -7,7 +7,7 @@ simulators step this one. The learning is the same as with one phase: every env 
 same noise (drawn once per step for all envs) and lands in the same storage slots.
 Checkpoints are written atomically and hold everything a bitwise-exact resume needs: weights, optimizer,
 normalizers, RNG states, the rollout carry (last observation, LSTM states, episode starts), the env's own
-state when it can give one, iteration and curriculum state.
+state when it can give one, iteration, the ADR level and curriculum state.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from disagg.envs.spec import EnvGroup, StepBatch
+from disagg.rl.adr import AdrCfg, AdrController
 from disagg.rl.models import ModelCfg, Policy
 from disagg.rl.ppo import PPO, PPOCfg
 from disagg.rl.rollout_stats import RolloutStats
@@ -36,6 +37,8 @@ class LearnerCfg:
 
   ppo: PPOCfg = field(default_factory=PPOCfg)
   model: ModelCfg = field(default_factory=ModelCfg)
+  adr: AdrCfg = field(default_factory=AdrCfg)
+  """Automatic domain randomization: the rule that widens the task's ranges (tasks with ranges only)."""
   actor_groups: tuple[str, ...] | None = None
   """Observation groups the actor sees (default: proprio + every image group, or mjlab's 'actor')."""
   critic_groups: tuple[str, ...] | None = None
@@ -140,6 +143,9 @@ class Learner:
     self.shuffle_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
     self.stats = RolloutStats(spec.reward_terms, spec.num_objects, self.device)
     self.iteration = 0
+    self.adr = AdrController(cfg.adr)
+    if cfg.adr.enabled:
+      envs.set_adr_level(self.adr.level, self.adr.increments)
     reset_obs = envs.reset()
     # Warm start: the first rollout acts on observations normalized by the reset states' statistics.
     self.policy.update_normalizers(reset_obs, collective.sum if collective is not None else None)
@@ -236,6 +242,7 @@ class Learner:
     start = time.perf_counter()
     stats = self.rollout()
     collect = time.perf_counter() - start
+    stats |= self._adr_step(stats)
     self.ppo.linear_lr(self.iteration, total_iterations)
     # As rsl_rl, the update already normalizes with statistics that include this rollout.
     self.policy.update_normalizers(self.storage.obs, self.collective.sum if self.collective is not None else None)
@@ -246,6 +253,15 @@ class Learner:
     stats |= {"perf/env_steps_per_s": steps / elapsed, "perf/collect_s": collect, "perf/update_s": elapsed - collect,
               "perf/storage_bytes": float(self.storage.nbytes()), "perf/learner_memory_bytes": float(self.memory_bytes())}
     return stats
+
+  def _adr_step(self, stats: dict[str, float]) -> dict[str, float]:
+    """Apply the ADR rule to this rollout's (all learners') statistics; a new level goes to the envs now,
+    so the next rollout runs at it. Returns the logged ADR scalars."""
+    if not self.cfg.adr.enabled:
+      return {}
+    if self.adr.update(stats.get("success/instant"), stats.get("episode/count", 0.0)):
+      self.envs.set_adr_level(self.adr.level, self.adr.increments)
+    return {"adr/level": self.adr.progress, "adr/increments": float(self.adr.level)}
 
   def memory_bytes(self) -> int:
     """Peak device memory on a GPU; on CPU the storage (process memory also holds the simulator)."""
@@ -264,7 +280,7 @@ class Learner:
             "carry": {"obs": [{g: x.clone() for g, x in obs.items()} for obs in self.obs],
                       "state": {k: tuple(x.clone() for x in hc) for k, hc in self.state.items()},
                       "starts": self.starts.clone()}, "env": env_state,
-            "curriculum": curriculum, "spec": self.envs.spec.to_dict(),
+            "curriculum": curriculum, "adr": self.adr.state_dict(), "spec": self.envs.spec.to_dict(),
             "groups": {"actor": self.policy.actor_groups, "critic": self.policy.critic_groups},
             "config": asdict(self.cfg)}
 
@@ -295,6 +311,9 @@ class Learner:
         self.obs = [{g: x.to(self.device) for g, x in obs.items()} for obs in carry["obs"]]
       self.state = {k: tuple(x.to(self.device) for x in hc) for k, hc in carry["state"].items()}
       self.starts = carry["starts"].to(self.device)
+    if "adr" in state and self.cfg.adr.enabled:
+      self.adr.load_state_dict(state["adr"])
+      self.envs.set_adr_level(self.adr.level, self.adr.increments)
     if state["curriculum"] and hasattr(self.envs, "load_curriculum_state"):
       self.envs.load_curriculum_state(state["curriculum"])
 

@@ -42,8 +42,9 @@ def make_env(name: str, num_envs: int, device: str = "cpu", cfg: GraspTaskCfg | 
   env_cfg = make_env_cfg(cfg, num_envs, play=play, env_offset=env_offset)
   env_cfg.seed = seed
   num_objects = len(env_cfg.scene.entities["object"].variants)
+  adr = cfg if cfg.randomization.enabled and not play else None
   return GraspEnv(env_cfg, device=device, goal=cfg.table.goal, success_threshold=cfg.rewards.success_threshold,
-                  num_objects=num_objects, env_offset=env_offset)
+                  num_objects=num_objects, env_offset=env_offset, task=adr)
 
 
 def _rsl_rl_cfg(name: str) -> RslRlOnPolicyRunnerCfg:

@@ -17,7 +17,7 @@ import torch
 from mjlab.envs import ManagerBasedRlEnv
 
 from disagg.tasks.grasp import mdp
-from disagg.tasks.grasp.env_cfg import SUCCESS_TERM
+from disagg.tasks.grasp.env_cfg import SUCCESS_TERM, GraspTaskCfg, apply_adr
 
 NO_SUCCESS = -1.0
 """`time_to_success` of an episode that did not end with a held success."""
@@ -25,8 +25,13 @@ NO_SUCCESS = -1.0
 
 class GraspEnv(ManagerBasedRlEnv):
   def __init__(self, cfg, device: str, goal: tuple[float, float, float], success_threshold: float,
-               num_objects: int, env_offset: int = 0, **kwargs) -> None:
+               num_objects: int, env_offset: int = 0, task: GraspTaskCfg | None = None, **kwargs) -> None:
+    """`task`: the config the env was built from, when its randomization may be widened by ADR (None:
+    built without randomization, e.g. for play; `set_adr_level` then changes nothing)."""
     self._goal = goal
+    self._task = task
+    self.adr_progress = 0.0
+    """The ADR progress (k / K) whose ranges the env randomizes with."""
     self._success_threshold = success_threshold
     self.num_objects = num_objects
     super().__init__(cfg=cfg, device=device, **kwargs)
@@ -41,6 +46,20 @@ class GraspEnv(ManagerBasedRlEnv):
   def success(self) -> torch.Tensor:
     """[N] bool: the object within the success threshold of the goal, now."""
     return mdp.success(self, self._goal, self._success_threshold).bool()
+
+  def set_adr_level(self, level: int, increments: int) -> None:
+    """Randomize with the ranges at ADR level `level` of `increments` (see `env_cfg.apply_adr`)."""
+    if increments < 1 or not 0 <= level <= increments:
+      raise ValueError(f"ADR level {level} of {increments} increments: must satisfy 0 <= level <= increments, "
+                       f"increments >= 1")
+    self.set_adr_progress(level / increments)
+
+  def set_adr_progress(self, alpha: float) -> None:
+    """Randomize with `ranges_at(alpha)`, alpha in [0, 1]."""
+    if self._task is None:
+      return
+    apply_adr(self, self._task, alpha)
+    self.adr_progress = alpha
 
   def _reset_idx(self, env_ids: torch.Tensor | None = None) -> None:
     # Called on the terminal state, before mjlab resets it: keep what the episode ended with.

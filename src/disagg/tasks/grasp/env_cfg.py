@@ -14,7 +14,9 @@ import mujoco
 from mjlab.entity import EntityCfg
 from mjlab.envs import ManagerBasedRlEnvCfg
 from mjlab.managers import ObservationGroupCfg, ObservationTermCfg
+from mjlab.managers.event_manager import EventTermCfg
 from mjlab.managers.reward_manager import RewardTermCfg
+from mjlab.managers.scene_entity_config import SceneEntityCfg
 from mjlab.managers.termination_manager import TerminationTermCfg
 from mjlab.envs import mdp as mjlab_mdp
 from mjlab.scene import SceneCfg
@@ -27,7 +29,7 @@ from disagg.tasks.grasp.actions import JointActionCfg, PalmActionCfg, joint_acti
 from disagg.tasks.grasp.cameras import (
   DEPTH_CAMERA, STEREO_CAMERAS, CameraCfg, add_cameras, camera_sensor_cfgs)
 from disagg.tasks.grasp.objects import ObjectsCfg, load_objects, objects_entity_cfg
-from disagg.tasks.grasp.randomization import RandomizationCfg, nominal, randomization_events
+from disagg.tasks.grasp.randomization import RandomizationCfg, RandRanges, nominal, randomization_events
 from disagg.tasks.grasp.robot import FINGERTIP_BODIES, RobotCfg, kuka_allegro_cfg
 
 TaskKind = Literal["state", "depth", "stereo_rgb"]
@@ -71,6 +73,10 @@ class RewardsCfg:
   lift_weight: float = 2.0
   """Weight of exp(-lift_scale * |z_goal - z_obj|)."""
   lift_scale: float = 8.5
+  lift_weight_terminal: float = 0.0
+  """lift_weight at full ADR progress: ADR anneals it linearly (DextrAH: 5 -> 0)."""
+  goal_scale_terminal: float = 20.0
+  """goal_scale at full ADR progress: ADR sharpens the object-to-goal term linearly (DextrAH: 15 -> 20)."""
   finger_curl_weight: float = -0.01
   """Weight of the squared finger deviation from the open hand."""
   action_weight: float = -0.001
@@ -144,18 +150,25 @@ def scene_spec(task: GraspTaskCfg) -> mujoco.MjSpec:
   return spec
 
 
+def _uniform(width: float) -> UniformNoiseCfg | None:
+  return UniformNoiseCfg(n_min=-width, n_max=width) if width > 0 else None
+
+
+def _object_pose_noise(r: RandRanges) -> dict[str, float]:
+  """The teacher's object-view noise parameters (`mdp.noisy_object_pose`)."""
+  return {"pos_noise": r.object_pos_noise, "pos_bias": r.object_pos_bias, "rot_noise": r.object_rot_noise,
+          "rot_bias": r.object_rot_bias}
+
+
 def _observations(task: GraspTaskCfg, sizes: tuple[float, ...], env_offset: int, noise: bool) -> dict:
   goal = task.table.goal
   ranges = task.randomization.initial if noise else nominal()
   identity = {"num_objects": len(sizes), "env_offset": env_offset}
   scale = {"sizes": sizes, "env_offset": env_offset}
 
-  def uniform(width: float):
-    return UniformNoiseCfg(n_min=-width, n_max=width) if width > 0 else None
-
   proprio = {
-    "joint_pos": ObservationTermCfg(func=mdp.joint_pos, noise=uniform(ranges.joint_pos_noise)),
-    "joint_vel": ObservationTermCfg(func=mdp.joint_vel, noise=uniform(ranges.joint_vel_noise)),
+    "joint_pos": ObservationTermCfg(func=mdp.joint_pos, noise=_uniform(ranges.joint_pos_noise)),
+    "joint_vel": ObservationTermCfg(func=mdp.joint_vel, noise=_uniform(ranges.joint_vel_noise)),
     "hand_points": ObservationTermCfg(func=mdp.hand_points_flat),
     "last_action": ObservationTermCfg(func=mjlab_mdp.last_action),
     "goal": ObservationTermCfg(func=mdp.goal_pos, params={"goal": goal}),
@@ -175,9 +188,7 @@ def _observations(task: GraspTaskCfg, sizes: tuple[float, ...], env_offset: int,
     "privileged": ObservationGroupCfg(privileged, enable_corruption=False),
   }
   if task.kind == "state":  # DextrAH's teacher: what a vision policy would have to infer from its images
-    pose = ObservationTermCfg(func=mdp.noisy_object_pose, params={
-      "pos_noise": ranges.object_pos_noise, "pos_bias": ranges.object_pos_bias,
-      "rot_noise": ranges.object_rot_noise, "rot_bias": ranges.object_rot_bias})
+    pose = ObservationTermCfg(func=mdp.noisy_object_pose, params=_object_pose_noise(ranges))
     groups["object"] = ObservationGroupCfg({
       "pose": pose,
       "onehot": ObservationTermCfg(func=mdp.object_onehot, params=identity),
@@ -195,16 +206,55 @@ def _observations(task: GraspTaskCfg, sizes: tuple[float, ...], env_offset: int,
   return groups
 
 
+def _annealed(r: RewardsCfg, alpha: float) -> tuple[float, float]:
+  """The lift weight and the object-to-goal sharpness at ADR progress `alpha`."""
+  return (r.lift_weight + alpha * (r.lift_weight_terminal - r.lift_weight),
+          r.goal_scale + alpha * (r.goal_scale_terminal - r.goal_scale))
+
+
 def _rewards(task: GraspTaskCfg) -> dict[str, RewardTermCfg]:
   r, goal = task.rewards, task.table.goal
+  lift_weight, goal_scale = _annealed(r, 0.0)
   return {
     "reach": RewardTermCfg(func=mdp.reach, weight=r.scale * r.reach_weight, params={"scale": r.reach_scale}),
     "object_to_goal": RewardTermCfg(func=mdp.object_to_goal, weight=r.scale * r.goal_weight,
-                                    params={"goal": goal, "scale": r.goal_scale}),
-    "lift": RewardTermCfg(func=mdp.lift, weight=r.scale * r.lift_weight, params={"goal": goal, "scale": r.lift_scale}),
+                                    params={"goal": goal, "scale": goal_scale}),
+    "lift": RewardTermCfg(func=mdp.lift, weight=r.scale * lift_weight, params={"goal": goal, "scale": r.lift_scale}),
     "finger_curl": RewardTermCfg(func=mdp.finger_curl, weight=r.scale * r.finger_curl_weight),
     "action": RewardTermCfg(func=mdp.action_l2, weight=r.scale * r.action_weight),
   }
+
+
+def _events(task: GraspTaskCfg, ranges: RandRanges, randomize: bool) -> dict[str, EventTermCfg]:
+  t = task.table
+  spawn = (t.center[0], t.center[1], t.top + t.drop_height)
+  camera_names = () if task.kind == "state" else tuple(
+    (DEPTH_CAMERA,) if task.kind == "depth" else STEREO_CAMERAS)
+  jitter = (task.camera.pos_jitter, math.radians(task.camera.rot_jitter_deg)) if randomize else (0.0, 0.0)
+  return randomization_events(ranges, task.randomization, spawn, jitter, camera_names, SCENE_ENTITY)
+
+
+def apply_adr(env, task: GraspTaskCfg, alpha: float) -> RandRanges:
+  """Set a built env's randomization to `task.randomization.ranges_at(alpha)` and anneal its rewards.
+
+  The live term configs of mjlab's managers are what their terms read on every call, so: the per-step
+  terms (the disturbance, observation noise, the reward weights and sharpness) change from the next step,
+  the reset-time events (physics, spawn pose, joint offsets, per-episode biases) at each env's next reset.
+  Returns the ranges set."""
+  r = task.randomization.ranges_at(alpha)
+  for name, term in _events(task, r, randomize=True).items():
+    live = env.event_manager.get_term_cfg(name)
+    # the entity selections were resolved to indices when the env was built: keep those
+    live.params.update({k: v for k, v in term.params.items() if not isinstance(v, SceneEntityCfg)})
+  obs = env.observation_manager
+  obs.get_term_cfg("proprio", "joint_pos").noise = _uniform(r.joint_pos_noise)
+  obs.get_term_cfg("proprio", "joint_vel").noise = _uniform(r.joint_vel_noise)
+  if task.kind == "state":
+    obs.get_term_cfg("object", "pose").params.update(_object_pose_noise(r))
+  lift_weight, goal_scale = _annealed(task.rewards, alpha)
+  env.reward_manager.get_term_cfg("lift").weight = task.rewards.scale * lift_weight
+  env.reward_manager.get_term_cfg("object_to_goal").params["scale"] = goal_scale
+  return r
 
 
 def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False, env_offset: int = 0) -> ManagerBasedRlEnvCfg:
@@ -219,11 +269,7 @@ def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False, env_offs
   randomize = task.randomization.enabled and not play
   ranges = task.randomization.initial if randomize else nominal()
   t = task.table
-  spawn = (t.center[0], t.center[1], t.top + t.drop_height)
-  camera_names = () if task.kind == "state" else tuple(
-    (DEPTH_CAMERA,) if task.kind == "depth" else STEREO_CAMERAS)
-  jitter = (task.camera.pos_jitter, math.radians(task.camera.rot_jitter_deg)) if randomize else (0.0, 0.0)
-  events = randomization_events(ranges, task.randomization, spawn, jitter, camera_names, SCENE_ENTITY)
+  events = _events(task, ranges, randomize)
   fingertips = ContactSensorCfg(
     name=FINGERTIP_SENSOR,
     primary=ContactMatch(mode="body", pattern=FINGERTIP_BODIES, entity="robot"),

@@ -101,8 +101,7 @@ class noisy_object_pose:
   offset drawn per episode and uniform noise drawn per step (the quaternion is renormalized)."""
 
   def __init__(self, cfg, env) -> None:
-    self.pos_bias_width = cfg.params["pos_bias"]
-    self.rot_bias_width = cfg.params["rot_bias"]
+    self.params = cfg.params  # the live parameters: ADR may widen the biases, drawn at the next reset
     self.pos_bias = torch.zeros(env.num_envs, 3, device=env.device)  # [N, 3] float32
     self.rot_bias = torch.zeros(env.num_envs, 4, device=env.device)  # [N, 4] float32
 
@@ -110,8 +109,9 @@ class noisy_object_pose:
     ids = slice(None) if env_ids is None else env_ids
     n = self.pos_bias[ids].shape[0]
     device = self.pos_bias.device
-    self.pos_bias[ids] = sample_uniform(-self.pos_bias_width, self.pos_bias_width, (n, 3), device)
-    self.rot_bias[ids] = sample_uniform(-self.rot_bias_width, self.rot_bias_width, (n, 4), device)
+    pos, rot = self.params["pos_bias"], self.params["rot_bias"]
+    self.pos_bias[ids] = sample_uniform(-pos, pos, (n, 3), device)
+    self.rot_bias[ids] = sample_uniform(-rot, rot, (n, 4), device)
 
   def __call__(self, env, pos_noise: float, pos_bias: float, rot_noise: float, rot_bias: float) -> torch.Tensor:
     del pos_bias, rot_bias  # drawn per episode in `reset`
