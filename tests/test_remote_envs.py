@@ -1,10 +1,11 @@
 """Simulator ranks over the wire (gloo, CPU): every StepBatch field reaches the learner, and any mjlab task
-runs as a sim rank."""
+runs as a sim rank; the ADR level reaches every sim in the action message."""
 
 import subprocess
 import sys
 import textwrap
 
+import pytest
 import torch
 
 from disagg.eval.logs import read_scalars
@@ -60,3 +61,49 @@ def test_an_mjlab_task_trains_on_two_simulator_ranks(tmp_path):
     assert [step for step, _ in scalars[f"reward_terms/{term}"]] == [1, 2], term
   assert any(value != 0 for _, value in scalars[f"reward_terms/{state['spec']['reward_terms'][0]}"])
   assert "success/instant" not in scalars
+
+
+ADR_LEVEL = textwrap.dedent("""
+  import datetime, json, os, torch, torch.distributed as dist
+  from disagg.envs.factory import make_env_group
+  from disagg.runtime.remote import RemoteEnvs
+  from disagg.runtime.sim_worker import run_sim
+  rank = int(os.environ["RANK"])
+  dist.init_process_group("gloo", rank=rank, world_size=3, timeout=datetime.timedelta(seconds=120))
+  if rank > 0:
+    envs = make_env_group("Disagg-Grasp-KukaAllegro-State", 2, "cpu", 0, env_offset=(rank - 1) * 2)
+    events, step, records = envs.env.event_manager, envs.step, []
+    def recording(actions):  # what this sim randomizes with when it takes the step
+      records.append([envs.env.adr_progress, list(events.get_term_cfg("friction").params["ranges"]),
+                      events.get_term_cfg("wrench").params["max_accel"]])
+      return step(actions)
+    envs.step = recording
+    run_sim([envs], 0, "cpu")
+    print("RECORDS", json.dumps(records))
+  else:
+    envs = RemoteEnvs((1, 2), "cpu", "cpu", 120.0)
+    actions = torch.zeros(envs.spec.num_envs, envs.spec.action_dim)
+    for level in (0, 0, 25, 25, 50):
+      envs.set_adr_level(level, 50)
+      envs.step(actions)
+    envs.close()
+  dist.destroy_process_group()
+""")
+
+
+def test_both_simulators_apply_the_learners_adr_level_at_the_same_step(run_ranks):
+  """The level travels in the action message; each sim's live DR config (read back in the sim) changes
+  with the step whose actions carried it."""
+  import json
+
+  from disagg.tasks import task_cfg
+
+  outs, codes = run_ranks(ADR_LEVEL, ranks=3, timeout=240)
+  assert codes == [0, 0, 0], [err[-2000:] for _, err in outs]
+  r = task_cfg("Disagg-Grasp-KukaAllegro-State").randomization
+  expected = [[a, list(r.ranges_at(a).friction_scale), r.ranges_at(a).wrench_accel] for a in (0, 0, 0.5, 0.5, 1)]
+  for out, _ in outs[1:]:
+    records = json.loads(out.split("RECORDS", 1)[1])
+    assert len(records) == len(expected)
+    for got, want in zip(records, expected):
+      assert got[0] == want[0] and got[1] == pytest.approx(want[1]) and got[2] == pytest.approx(want[2])

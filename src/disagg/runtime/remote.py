@@ -51,6 +51,7 @@ class RemoteEnvs(EnvGroup):
     self.action_fields = {name: self.actions.field(name)[0] for name in ("header", "actions")}  # [blocks, ...]
     self.present: tuple[str, ...] | None = None  # the optional StepBatch fields the sims report (first step)
     self.steps = [0] * phases  # steps sent to each phase
+    self.adr = (0, 0)  # (level, increments) sent with every action message; increments 0: no ADR
     self._sends: list[list] = [[] for _ in range(phases)]
     self._recvs: list[list] = [[] for _ in range(phases)]
     for p in range(phases):  # each sim sends its phases' reset observations first, into slot 0
@@ -150,6 +151,10 @@ class RemoteEnvs(EnvGroup):
                      reward_terms={t: terms[:, i].reshape(-1).to(self.device)
                                    for i, t in enumerate(self.spec.reward_terms)}, **optional)
 
+  def set_adr_level(self, level: int, increments: int) -> None:
+    """Every sim applies it on receiving the next action message (inside that message's header)."""
+    self.adr = (int(level), int(increments))
+
   def reset(self) -> dict[str, torch.Tensor]:
     """Observations after reset, [blocks, block_envs, ...] (views of slot 0: only before the first step)."""
     if any(self.steps):
@@ -161,8 +166,8 @@ class RemoteEnvs(EnvGroup):
     if self._sends[phase] or self._recvs[phase]:
       raise RuntimeError(f"phase {phase}: send called twice without a receive in between")
     self.steps[phase] += 1
-    header = self.action_fields["header"][phase::self.phases]  # [sims, 2] int64
-    wire.write_header(header.t(), wire.COMMAND_STEP, self.steps[phase])
+    header = self.action_fields["header"][phase::self.phases]  # [sims, 4] int64
+    wire.write_header(header.t(), wire.COMMAND_STEP, self.steps[phase], *self.adr)
     dst = self.action_fields["actions"][phase::self.phases]  # [sims, block_envs, A]
     dst.copy_(actions.reshape(dst.shape))
     for b in self._blocks_of(phase):

@@ -3,6 +3,9 @@
     send spec; send reset observations
     loop: receive actions -> env.step -> pack -> send       (until the learner says stop)
 
+The action message's header also carries the ADR level the learner decided; a sim applies a new one to
+every env group it serves before stepping with those actions.
+
 With `--pipeline 2` the sim holds its envs as two groups and runs that loop over them in turn, so the
 learner's inference on one half overlaps the stepping of the other.
 
@@ -10,7 +13,8 @@ An exception inside the env (its reset or a step) is sent to the learner as an e
 name it) before this rank exits non-zero; a learner that disappears makes the receive fail instead of
 hanging. Every step message carries the step counter of the actions it answers, which the learner checks.
 
-Per message the host reads one word, the command (it must know whether to step before stepping); headers
+Per message the host reads the header once (the command: it must know whether to step before stepping; and
+the ADR level); headers
 are written with fills, and buffers the transport keeps in host memory for a GPU env are pinned.
 """
 
@@ -52,15 +56,20 @@ def run_sim(groups, learner_rank: int, comm_device) -> int:
       raise
     sends.append(dist.isend(buf, dst=learner_rank))
   steps = 0
+  adr = (0, 0)  # the (level, increments) applied; increments 0: no ADR
   while True:
     for phase, (envs, out, buf) in enumerate(zip(groups, outs, out_bufs)):
       dist.recv(in_buf, src=learner_rank)
-      command = int(inp["header"][0])
+      command, _, level, increments = inp["header"].tolist()
       if command == wire.COMMAND_STOP:
         return steps
       sends[phase].wait()  # this phase's last message is out: its buffer may be rewritten
       steps += phase == 0
       try:
+        if increments > 0 and (level, increments) != adr:
+          for group in groups:
+            group.set_adr_level(level, increments)
+          adr = (level, increments)
         batch = envs.step(inp["actions"].to(envs.device))
         wire.pack_step(out, spec, batch, steps)
       except Exception as err:

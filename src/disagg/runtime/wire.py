@@ -4,7 +4,8 @@ The layout comes from the simulator's EnvSpec alone. Sim -> learner ("step"): a 
 counter, error length, which optional StepBatch fields the task reports), an error text area, then every
 observation group in its own dtype (depth stays uint16), reward, terminated, truncated and the
 finished-episode statistics, each 8-byte aligned.
-Learner -> sim ("action"): a header (command, step counter) and the actions. `views` gives tensors that
+Learner -> sim ("action"): a header (command, step counter, ADR level k and increments K) and the
+actions: the level every sim randomizes at travels with every step's actions (K = 0: no ADR). `views` gives tensors that
 alias the buffer, so unpacking copies nothing.
 
 A learner receives into a `Ring`: [slots, blocks, message bytes], one message per block (a simulator, or
@@ -27,6 +28,8 @@ ERROR_BYTES = 2048
 """Room for a simulator's error message."""
 STATUS_OK, STATUS_ERROR = 0, 1
 COMMAND_STEP, COMMAND_STOP = 0, 1
+ACTION_HEADER = ("command", "step", "adr_level", "adr_increments")
+"""The action message's header words, in order."""
 OPTIONAL_FIELDS = {"success": False, "episode_time_to_success": -1.0, "object_index": 0}
 """StepBatch fields a task may leave None, and what the message holds then."""
 PRESENT_WORD = 3
@@ -82,8 +85,9 @@ def step_layout(spec: EnvSpec) -> Layout:
 
 
 def action_layout(spec: EnvSpec) -> Layout:
-  """Learner -> sim message: command header and the actions of the sim's envs."""
-  return Layout([("header", (2,), torch.int64), ("actions", (spec.num_envs, spec.action_dim), torch.float32)])
+  """Learner -> sim message: header (ACTION_HEADER) and the actions of the sim's envs."""
+  return Layout([("header", (len(ACTION_HEADER),), torch.int64),
+                 ("actions", (spec.num_envs, spec.action_dim), torch.float32)])
 
 
 def pin_for(comm_device, device) -> bool:
