@@ -1,5 +1,7 @@
 """`disagg train` on the depth grasp task writes checkpoints and TensorBoard scalars, resumes, and plays."""
 
+import json
+
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -33,6 +35,20 @@ def test_train_writes_checkpoints_and_event_files(run):
               "perf/learner_memory_bytes", "reward_terms/reach", "reward_terms/lift"):
     assert tag in tags, tag
   assert [e.step for e in events.Scalars("kl")] == [1, 2]
+
+
+def test_train_logs_adr_and_writes_the_run_summary(run, capsys):
+  summary = json.loads((run / "summary.json").read_text())
+  state = torch.load(run / "last.pt", weights_only=False)
+  horizon = state["config"]["ppo"]["horizon"]
+  assert summary["adr_inc"] == 0.0 and summary["adr_increments"] == 50 and summary["full_adr"] is False
+  assert summary["iterations"] == 2 and summary["env_steps"] == 2 * horizon * 8 and summary["wall_s"] > 0
+  assert 0.0 <= summary["success_rate"] <= 1.0 and summary["success_rate_iterations"] == 2
+  assert state["adr"] == {"level": 0, "increments": 50, "resets_since_change": state["adr"]["resets_since_change"]}
+  events = EventAccumulator(str(run))
+  events.Reload()
+  for tag in ("adr/level", "adr/increments", "success/instant"):
+    assert [e.step for e in events.Scalars(tag)] == [1, 2], tag
 
 
 def test_train_resumes_from_its_last_checkpoint(run, capsys):

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import sys
+import time
+from collections import deque
 from pathlib import Path
 
 import torch
@@ -20,6 +23,8 @@ from disagg.rl.rollout_stats import object_table_markdown
 
 LAST = "last.pt"
 """The checkpoint always holding the newest state of a run."""
+SUMMARY = "summary.json"
+"""The end-of-run figures (ADR Inc., full ADR, success rate, env steps, wall time), in the log dir."""
 
 
 def _save(learner: Learner, log_dir: Path) -> Path:
@@ -61,6 +66,31 @@ def _close(envs) -> None:
     print(f"[disagg] closing the envs failed: {type(err).__name__}: {err}", file=sys.stderr)
 
 
+def run_summary(learner: Learner, recent_sr: list[float], wall_s: float) -> dict:
+  """The paper's per-run figures: ADR Inc. (k / K), whether the terminal ranges were reached (k == K), the
+  instantaneous success rate averaged over the last iterations (None for tasks without success), env steps
+  over all learners since the run's first iteration, and this process's wall time."""
+  adr = learner.adr
+  return {"adr_inc": adr.progress, "adr_level": adr.level, "adr_increments": adr.increments,
+          "full_adr": adr.level == adr.increments,
+          "success_rate": sum(recent_sr) / len(recent_sr) if recent_sr else None,
+          "success_rate_iterations": len(recent_sr), "iterations": learner.iteration,
+          "env_steps": learner.iteration * learner.cfg.ppo.horizon * learner.total_envs, "wall_s": wall_s}
+
+
+def summary_line(summary: dict) -> str:
+  sr = summary["success_rate"]
+  return (f"ADR Inc. {summary['adr_inc']:.3f} ({summary['adr_level']}/{summary['adr_increments']}), full ADR "
+          f"{'yes' if summary['full_adr'] else 'no'}, SR {'-' if sr is None else f'{sr:.3f}'} (last "
+          f"{summary['success_rate_iterations']} iterations), {summary['env_steps']:,} env steps, "
+          f"{summary['wall_s']:.1f} s")
+
+
+def write_json(obj: dict, path: Path) -> None:
+  path.parent.mkdir(parents=True, exist_ok=True)
+  path.write_text(json.dumps(obj, indent=2) + "\n")
+
+
 class TrainingFault(RuntimeError):
   """Training stopped because its env group failed; a checkpoint was written first."""
 
@@ -84,6 +114,7 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
   """Train on `envs` (default: a local env group for the task); only the main learner logs and saves,
   except that on a fault or a stop signal every learner saves (`rank` names the others' files)."""
   task_cfg = check_train_cfg(cfg)
+  started = time.perf_counter()
   device = device or resolve_device(cfg.device)
   if envs is None:
     envs = make_env_group(cfg.task, cfg.num_envs, device, cfg.seed, task_cfg=task_cfg)
@@ -100,6 +131,7 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
   bar = tqdm(total=cfg.iterations, initial=learner.iteration, desc=f"train {cfg.task}", unit="it",
              dynamic_ncols=True, disable=not is_main)
   signals = StopSignals().install()  # SIGTERM (torchrun, schedulers) stops like Ctrl-C
+  recent_sr = deque(maxlen=learner.cfg.adr.summary_iterations)
   try:
     while learner.iteration < cfg.iterations:
       try:
@@ -108,6 +140,8 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
         with signals.held(raise_after=False):
           path = _stop_save(learner, log_dir, is_main, rank)
         raise TrainingFault(f"{err}; saved {path} (resume with --resume {log_dir / LAST})") from err
+      if "success/instant" in stats:
+        recent_sr.append(stats["success/instant"])
       if writer is not None:
         for key, value in stats.items():
           writer.add_scalar(key, value, learner.iteration)
@@ -126,6 +160,9 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
       with signals.held():
         path = _save(learner, log_dir)
       print(f"[disagg] {learner.iteration} iterations; checkpoint {path}")
+      summary = run_summary(learner, list(recent_sr), time.perf_counter() - started)
+      write_json(summary, log_dir / SUMMARY)
+      print(f"[disagg] {summary_line(summary)}; wrote {log_dir / SUMMARY}")
   except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (faults.Interrupted)
     with signals.held(raise_after=False):
       path = _stop_save(learner, log_dir, is_main, rank)
