@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Literal
@@ -35,8 +36,9 @@ class TaskSelect:
   """Folder of OBJ/STL meshes to grasp instead of the procedural set."""
   action: Literal["joint", "palm"] | None = None
   """Action space: 'joint' (23-D) or 'palm' (11-D palm pose + synergies); default: the task's."""
-  env: GraspTaskCfg | None = None
-  """Every other task knob (e.g. --env.camera.noise.dropout-prob 0.1); its kind follows --task."""
+  env: GraspTaskCfg = field(default_factory=GraspTaskCfg)
+  """Every other task knob (e.g. --env.camera.noise.dropout-prob 0.1); its kind follows --task. (Not
+  optional: under mjlab's AvoidSubcommands an optional default of None would leave no --env.* flags.)"""
 
   def resolved_task_cfg(self) -> GraspTaskCfg | None:
     """The grasp-task config with the top-level overrides applied (None for other tasks); checks them."""
@@ -47,14 +49,13 @@ class TaskSelect:
     if self.num_envs < 1:
       raise ValueError(f"--num-envs {self.num_envs}: must be >= 1")
     if self.task not in GRASP_TASKS:
-      given = [f for f in ("resolution", "objects", "action", "env") if getattr(self, f) is not None]
+      given = [f for f in ("resolution", "objects", "action") if getattr(self, f) is not None]
+      given += ["env"] if self.env != GraspTaskCfg(kind=self.env.kind) else []
       if given:
         raise ValueError(f"--{given[0]} applies to the grasp tasks only, not to --task {self.task}")
       return None
-    cfg = task_cfg(self.task)
-    if self.env is not None:
-      self.env.kind = cfg.kind
-      cfg = self.env
+    kind = task_cfg(self.task).kind
+    cfg = replace(copy.deepcopy(self.env), kind=kind)
     if self.resolution is not None:
       cfg.camera.resolution = self.resolution
     parse_resolution(cfg.camera.resolution)
