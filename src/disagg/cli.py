@@ -7,7 +7,7 @@ import sys
 
 import tyro
 
-from disagg.config import PlayCfg, TrainCfg
+from disagg.config import EvalCfg, PlayCfg, TrainCfg
 
 QUIET_ENV = "MJLAB_WARP_QUIET"
 """Set to 0 to see Warp report every kernel module it loads or compiles."""
@@ -26,6 +26,13 @@ def play(cfg: PlayCfg, argv: list[str]) -> int:
   from disagg.eval.play import run_play
 
   run_play(cfg)
+  return 0
+
+
+def evaluate(cfg: EvalCfg, argv: list[str]) -> int:
+  from disagg.eval.evaluate import run_eval
+
+  run_eval(cfg)
   return 0
 
 
@@ -50,7 +57,7 @@ def train(cfg: TrainCfg, argv: list[str]) -> int:
   return 0
 
 
-COMMANDS = {"train": (TrainCfg, train), "play": (PlayCfg, play)}
+COMMANDS = {"train": (TrainCfg, train), "play": (PlayCfg, play), "eval": (EvalCfg, evaluate)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -67,7 +67,21 @@ class TaskSelect:
 
 
 @dataclass
-class PlayCfg(TaskSelect):
+class ViewCfg(TaskSelect):
+  """What `play` and `eval` share: where their pictures go and how they are made."""
+
+  out: Path = Path("out/play")
+  """Folder for frames.png (a grid of several worlds) and video.mp4 (one world)."""
+  grid_worlds: int = 8
+  """Worlds shown in the frame grid (at most num_envs)."""
+  video_fps: int = 30
+  """Frame rate of the video (one frame every 60/video_fps policy steps)."""
+  num_envs: int = field(default=8)
+  """Parallel environments (worlds)."""
+
+
+@dataclass
+class PlayCfg(ViewCfg):
   """`disagg play`: step a task with zero, random or scripted actions and save what its cameras see."""
 
   steps: int = 120
@@ -77,14 +91,22 @@ class PlayCfg(TaskSelect):
   actions: Literal["zero", "random", "oracle"] = "random"
   """Actions to send: all zeros, uniform in [-1, 1], or the scripted grasp (palm actions; about 7 s of
   steps, e.g. --steps 480)."""
-  out: Path = Path("out/play")
-  """Folder for frames.png (a grid of several worlds) and video.mp4 (one world)."""
-  grid_worlds: int = 8
-  """Worlds shown in the frame grid (at most num_envs)."""
-  video_fps: int = 30
-  """Frame rate of the video (one frame every 60/video_fps policy steps)."""
-  num_envs: int = field(default=8)
-  """Parallel environments (worlds)."""
+
+
+@dataclass
+class EvalCfg(ViewCfg):
+  """`disagg eval`: episodes of a policy (or scripted actions) at an ADR level, with the success figures."""
+
+  checkpoint: Path | None = None
+  """A `disagg train` checkpoint: its policy (deterministic), its ADR level for --adr current."""
+  actions: Literal["policy", "zero", "random", "oracle"] = "policy"
+  """The checkpoint's policy, or zeros, uniform noise in [-1, 1], the scripted grasp (palm actions)."""
+  episodes: int = 64
+  """Episodes to evaluate (at least; every env runs the same number, ceil(episodes / num_envs))."""
+  adr: str = "terminal"
+  """Randomization ranges: 'terminal', 'current' (the checkpoint's ADR level) or an ADR progress in [0, 1]."""
+  out: Path = Path("out/eval")
+  """Folder for results.json, frames.png and video.mp4."""
 
 
 @dataclass

@@ -1,1 +1,1 @@
-"""Evaluation: play, frames and videos (metrics, benchmarks and protocols join here)."""
+"""Evaluation: play, eval (success figures at an ADR level), frames and videos (benchmarks and protocols join here)."""

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from disagg.config import PlayCfg
+from disagg.config import PlayCfg, ViewCfg
 from disagg.eval import frames as fr
 from disagg.tasks.grasp.cameras import VIEWER_CAMERA
 
@@ -38,22 +38,23 @@ def _pictures(env, obs, kind: str, near: float, far: float, worlds: int) -> list
   return list(rgb)
 
 
-class _Actor:
+class Actor:
   """Where play's actions come from: zeros, uniform noise, the scripted grasp, or a checkpoint's policy
   (its mean)."""
 
-  def __init__(self, cfg: PlayCfg, envs, env, task) -> None:
+  def __init__(self, cfg: ViewCfg, envs, env, task, checkpoint: Path | None) -> None:
+    """`cfg.actions` says where the actions come from unless a `checkpoint` is given."""
     self.cfg, self.envs = cfg, envs
     self.generator = torch.Generator(device=envs.device).manual_seed(cfg.seed)
     self.policy = self.oracle = None
-    if cfg.checkpoint is None and cfg.actions == "oracle":
+    if checkpoint is None and cfg.actions == "oracle":
       from disagg.tasks.grasp.oracle import GraspOracle
 
       self.oracle = GraspOracle(env, task.table.goal)
-    if cfg.checkpoint is not None:
+    if checkpoint is not None:
       from disagg.rl.train import load_policy
 
-      self.policy = load_policy(cfg.checkpoint, envs, envs.device)
+      self.policy = load_policy(checkpoint, envs, envs.device)
       self.state = self.policy.initial_state(cfg.num_envs, envs.device)
       self.starts = torch.ones(cfg.num_envs, dtype=torch.bool, device=envs.device)
 
@@ -74,34 +75,68 @@ class _Actor:
       self.starts = batch.done
 
 
-def run_play(cfg: PlayCfg) -> dict[str, float]:
-  """Run the play loop; returns the measured figures (also printed)."""
-  from disagg.envs import LocalEnvs
-  from disagg.tasks import make_env
+class Recorder:
+  """The video of world 0 (a frame every 60/video_fps steps) and, at the end, a grid of several worlds."""
 
+  def __init__(self, cfg: ViewCfg, env, task) -> None:
+    self.env, self.kind, self.fps = env, task.kind, cfg.video_fps
+    self.near, self.far = task.camera.near, task.camera.far
+    self.worlds = min(cfg.grid_worlds, cfg.num_envs)
+    self.every = max(1, round(1.0 / (env.step_dt * cfg.video_fps)))
+    self.scale = max(1, 240 // task.camera.size[1])
+    self.video: list[np.ndarray] = []
+
+  def observe(self, step: int, obs) -> None:
+    if step % self.every == 0:
+      self.video.append(fr.upscale(_pictures(self.env, obs, self.kind, self.near, self.far, 1)[0], self.scale))
+
+  def write(self, out: Path, obs) -> None:
+    """frames.png (the worlds as `obs` shows them) and video.mp4 in `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    tiles = [fr.upscale(p, self.scale) for p in _pictures(self.env, obs, self.kind, self.near, self.far, self.worlds)]
+    fr.write_png(out / "frames.png", fr.grid(tiles, columns=min(4, self.worlds)))
+    fr.write_video(out / "video.mp4", self.video, fps=self.fps)
+
+
+def check_view_cfg(cfg: ViewCfg, checkpoint: Path | None, command: str):
+  """The grasp-task config of a play or eval run, after refusing what it cannot run."""
   task = cfg.resolved_task_cfg()
   if task is None:
-    raise ValueError(f"--task {cfg.task}: play runs the grasp tasks")
-  if cfg.steps < 1:
-    raise ValueError(f"--steps {cfg.steps}: must be >= 1")
-  if cfg.checkpoint is not None and not Path(cfg.checkpoint).is_file():
-    raise ValueError(f"--checkpoint {cfg.checkpoint}: no such checkpoint")
-  if cfg.actions == "oracle" and task.action != "palm":
+    raise ValueError(f"--task {cfg.task}: {command} runs the grasp tasks")
+  if checkpoint is not None and not Path(checkpoint).is_file():
+    raise ValueError(f"--checkpoint {checkpoint}: no such checkpoint")
+  if checkpoint is None and cfg.actions == "oracle" and task.action != "palm":
     raise ValueError(f"--actions oracle drives the palm action space: --action {task.action} is not 'palm'")
+  return task
+
+
+def build_view_env(cfg: ViewCfg, task, play: bool):
+  """The env (`play`: no randomization, endless episodes; else as trained), its env group and device; the
+  state task gets the unobserved viewer camera for the pictures."""
+  from disagg.tasks import make_env
+
   task.viewer_camera = task.kind == "state"
   device = resolve_device(cfg.device)
   print(f"[disagg] building {cfg.num_envs} worlds of {cfg.task} on {device} (MuJoCo Warp compiles its "
         "kernels on first use, then caches them)", flush=True)
-  env = make_env(cfg.task, cfg.num_envs, device=device, cfg=task, play=True, seed=cfg.seed)
+  env = make_env(cfg.task, cfg.num_envs, device=device, cfg=task, play=play, seed=cfg.seed)
+  return env, device
+
+
+def run_play(cfg: PlayCfg) -> dict[str, float]:
+  """Run the play loop; returns the measured figures (also printed)."""
+  from disagg.envs import LocalEnvs
+
+  task = check_view_cfg(cfg, cfg.checkpoint, "play")
+  if cfg.steps < 1:
+    raise ValueError(f"--steps {cfg.steps}: must be >= 1")
+  env, device = build_view_env(cfg, task, play=True)
   envs = LocalEnvs(env)
-  actor = _Actor(cfg, envs, env, task)
-  worlds = min(cfg.grid_worlds, cfg.num_envs)
-  near, far = task.camera.near, task.camera.far
-  every = max(1, round(1.0 / (env.step_dt * cfg.video_fps)))
-  scale = max(1, 240 // task.camera.size[1])
+  actor = Actor(cfg, envs, env, task, cfg.checkpoint)
+  recorder = Recorder(cfg, env, task)
 
   obs = envs.reset()
-  video, succeeded = [], torch.zeros(cfg.num_envs, dtype=torch.bool, device=envs.device)
+  succeeded = torch.zeros(cfg.num_envs, dtype=torch.bool, device=envs.device)
   start, warm_steps = None, 0
   for step in tqdm(range(cfg.steps), desc=f"play {cfg.task}", unit="step", dynamic_ncols=True):
     if step == 1:  # the first step compiles kernels; time from the second one
@@ -111,18 +146,14 @@ def run_play(cfg: PlayCfg) -> dict[str, float]:
     obs = batch.obs
     succeeded |= batch.episode_success
     warm_steps += 1
-    if step % every == 0:
-      video.append(fr.upscale(_pictures(env, obs, task.kind, near, far, 1)[0], scale))
+    recorder.observe(step, obs)
   if device.startswith("cuda"):
     torch.cuda.synchronize()
   elapsed = time.perf_counter() - start if start is not None else float("nan")
   steps_per_s = warm_steps * cfg.num_envs / elapsed if cfg.steps > 1 else float("nan")
 
   out = Path(cfg.out)
-  out.mkdir(parents=True, exist_ok=True)
-  tiles = [fr.upscale(p, scale) for p in _pictures(env, obs, task.kind, near, far, worlds)]
-  fr.write_png(out / "frames.png", fr.grid(tiles, columns=min(4, worlds)))
-  fr.write_video(out / "video.mp4", video, fps=cfg.video_fps)
+  recorder.write(out, obs)
   # Play episodes end only on a held success (or the object leaving the workspace): success is the
   # fraction of worlds that held their object at the goal at least once.
   success_rate = float(succeeded.float().mean())

@@ -95,9 +95,12 @@ class RolloutStats:
     return ended, held
 
 
-def object_table_markdown(ended: list[int], held: list[int]) -> str:
-  """Per object: episodes ended, held successes and their rate, as a Markdown table (TensorBoard's text)."""
+def object_table_markdown(ended: list[int], held: list[int], skip_empty: bool = False) -> str:
+  """Per object: episodes ended, held successes and their rate, as a Markdown table (TensorBoard's text);
+  `skip_empty`: only the objects with episodes."""
   rows = ["| object | episodes | successes | rate |", "|---:|---:|---:|---:|"]
   for i, (n, s) in enumerate(zip(ended, held)):
+    if skip_empty and not n:
+      continue
     rows.append(f"| {i} | {n} | {s} | {s / n:.2f} |" if n else f"| {i} | 0 | 0 | - |")
   return "\n".join(rows)

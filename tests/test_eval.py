@@ -1,0 +1,82 @@
+"""`disagg eval`: the Wilson interval, results.json from scripted actions and from a checkpoint's policy at
+its own ADR level, and bad input refused before anything is written."""
+
+import json
+
+import pytest
+
+from disagg.cli import main
+from disagg.eval.evaluate import wilson_interval
+
+STATE = "Disagg-Grasp-KukaAllegro-State"
+SHORT = ["--task", STATE, "--num-envs", "2", "--device", "cpu", "--env.episode-length-s", "0.25"]
+"""Two worlds and 15-step episodes: a few episodes end within seconds on CPU."""
+
+
+def test_wilson_interval_matches_the_hand_computed_values():
+  # 8 of 10: p = 0.8, z = 1.96: (p + z^2/2n) / (1 + z^2/n) -+ z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n)
+  assert wilson_interval(8, 10) == pytest.approx((0.4902, 0.9433), abs=1e-4)
+  assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+  assert wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+  with pytest.raises(ValueError, match="11 successes of 10 trials"):
+    wilson_interval(11, 10)
+
+
+def test_eval_of_scripted_actions_writes_results_frames_and_video(tmp_path, capsys):
+  out = tmp_path / "oracle"
+  assert main(["eval", *SHORT, "--actions", "oracle", "--episodes", "3", "--adr", "0.5", "--out", str(out)]) == 0
+  results = json.loads((out / "results.json").read_text())
+  assert results["source"] == "oracle actions" and results["adr_progress"] == 0.5
+  assert results["episodes"] == 4  # every env runs ceil(3 / 2) = 2 episodes
+  successes = round(results["episode_success_rate"] * 4)
+  assert results["episode_success_wilson_95"] == pytest.approx(list(wilson_interval(successes, 4)))
+  assert 0.0 <= results["instant_success_rate"] <= 1.0
+  assert sum(o["episodes"] for o in results["per_object"]) == 4
+  assert (out / "frames.png").stat().st_size > 0 and (out / "video.mp4").stat().st_size > 0
+  assert "95% Wilson" in capsys.readouterr().out
+
+
+def test_eval_runs_a_checkpoint_at_its_own_adr_level(tmp_path):
+  from disagg.envs import LocalEnvs
+  from disagg.rl import Learner, LearnerCfg, PPOCfg
+  from disagg.tasks import make_env
+  from test_ppo import small_model
+
+  learner = Learner(LocalEnvs(make_env(STATE, 2, seed=0)), LearnerCfg(ppo=PPOCfg(horizon=4, seq_len=4),
+                                                                       model=small_model()), "cpu")
+  learner.adr.level = 10  # of 50
+  learner.save(tmp_path / "ckpt.pt")
+  out = tmp_path / "policy"
+  assert main(["eval", *SHORT, "--checkpoint", str(tmp_path / "ckpt.pt"), "--episodes", "2", "--adr", "current",
+               "--out", str(out)]) == 0
+  results = json.loads((out / "results.json").read_text())
+  assert results["source"].startswith("policy") and results["adr_progress"] == pytest.approx(0.2)
+  assert results["checkpoint_adr_inc"] == pytest.approx(0.2) and results["checkpoint_full_adr"] is False
+  assert results["episodes"] == 2 and len(results["episode_success_wilson_95"]) == 2
+
+
+@pytest.mark.parametrize("flags, message", [
+  (["--actions", "oracle", "--adr", "1.5"], "--adr 1.5: must be one of terminal, current or an ADR progress in [0, 1]"),
+  (["--actions", "oracle", "--adr", "widest"], "--adr widest: must be one of"),
+  (["--actions", "oracle", "--adr", "current"], "--adr current: needs a --checkpoint"),
+  (["--actions", "oracle", "--episodes", "0"], "--episodes 0: must be >= 1"),
+  (["--checkpoint", "nope.pt"], "--checkpoint nope.pt: no such checkpoint"),
+  ([], "--actions policy: needs --checkpoint"),
+])
+def test_bad_eval_input_is_refused_by_name_and_writes_nothing(tmp_path, capsys, flags, message):
+  out = tmp_path / "eval"
+  assert main(["eval", *SHORT, *flags, "--out", str(out)]) == 2
+  assert message in capsys.readouterr().err
+  assert not out.exists()
+
+
+def test_a_checkpoint_of_another_observation_layout_is_refused(tmp_path, capsys):
+  from disagg.rl import Learner, LearnerCfg
+  from disagg.tasks.toy import MemoryEnvs
+  from test_ppo import small_model
+
+  Learner(MemoryEnvs(4), LearnerCfg(model=small_model()), "cpu").save(tmp_path / "toy.pt")
+  out = tmp_path / "eval"
+  assert main(["eval", *SHORT, "--checkpoint", str(tmp_path / "toy.pt"), "--out", str(out)]) == 2
+  assert f"--checkpoint {tmp_path / 'toy.pt'}: trained on observations" in capsys.readouterr().err
+  assert not out.exists()
