@@ -125,3 +125,30 @@ def test_a_play_env_has_no_ranges_to_widen():
   env = make_env("Disagg-Grasp-KukaAllegro-State", 1, play=True, seed=0)
   env.set_adr_level(50, 50)
   assert env.adr_progress == 0.0 and env.event_manager.get_term_cfg("wrench").params["max_accel"] == 0.0
+
+
+DATA_PARALLEL = """
+import datetime, os, sys, torch.distributed as dist
+sys.path.insert(0, os.environ["TESTS"])
+from test_adr import ToldSuccessEnvs, _cfg
+from disagg.rl import Learner
+from disagg.runtime.collective import Collective
+rank = int(os.environ["RANK"])
+dist.init_process_group("gloo", rank=rank, world_size=2, timeout=datetime.timedelta(seconds=60))
+collective = Collective(None, "cpu", (0, 1), step_timeout=60.0, start_timeout=60.0)
+envs = ToldSuccessEnvs(rate=1.0 if rank == 0 else 0.0, num_envs=6)  # together about 0.5
+learner = Learner(envs, _cfg(increments=4, threshold=0.4, min_resets=0), "cpu", collective=collective,
+                  env_offset=6 * rank, total_envs=12)
+for _ in range(3):
+  learner.iterate(3)
+print("LEVELS", [k for k, _ in envs.levels])
+dist.destroy_process_group()
+"""
+
+
+def test_data_parallel_learners_agree_on_the_level_from_all_their_envs(run_ranks):
+  """Only learner 0's envs succeed: alone, learner 1 would never rise; over both, the rate passes 0.4."""
+  outs, codes = run_ranks(DATA_PARALLEL, timeout=180)
+  assert codes == [0, 0], [err[-2000:] for _, err in outs]
+  levels = [out.split("LEVELS", 1)[1].strip() for out, _ in outs]
+  assert levels[0] == levels[1] == "[0, 1, 2, 3]"
