@@ -1,5 +1,6 @@
 """`disagg play`: step a task with zero, random or scripted (oracle) actions, report env-steps/s and the
-success rate, save frames and a video."""
+success rate, save frames and a video. Its pieces (env builder, actor, recorder) are what `disagg eval`
+runs too."""
 
 from __future__ import annotations
 
@@ -105,14 +106,14 @@ def check_view_cfg(cfg: ViewCfg, checkpoint: Path | None, command: str):
     raise ValueError(f"--task {cfg.task}: {command} runs the grasp tasks")
   if checkpoint is not None and not Path(checkpoint).is_file():
     raise ValueError(f"--checkpoint {checkpoint}: no such checkpoint")
-  if checkpoint is None and cfg.actions == "oracle" and task.action != "palm":
+  if cfg.actions == "oracle" and task.action != "palm":
     raise ValueError(f"--actions oracle drives the palm action space: --action {task.action} is not 'palm'")
   return task
 
 
 def build_view_env(cfg: ViewCfg, task, play: bool):
-  """The env (`play`: no randomization, endless episodes; else as trained), its env group and device; the
-  state task gets the unobserved viewer camera for the pictures."""
+  """The env (`play`: no randomization, endless episodes; else as trained) and its device; the state task
+  gets the unobserved viewer camera for the pictures."""
   from disagg.tasks import make_env
 
   task.viewer_camera = task.kind == "state"
