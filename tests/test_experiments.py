@@ -1,0 +1,54 @@
+"""The paper's experiments as protocols: Table 2's aggregation from run summaries, its refusals, and a CPU
+smoke run of DP and disaggregated tiny trainings that prints the table."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import table2  # noqa: E402
+
+SCRIPT = Path(table2.__file__)
+
+
+def _summary(path: Path, adr_inc: float, full: bool, sr: float) -> None:
+  path.mkdir(parents=True)
+  (path / "summary.json").write_text(json.dumps({"adr_inc": adr_inc, "full_adr": full, "success_rate": sr}))
+
+
+def test_the_table_aggregates_seeds_into_the_papers_columns(tmp_path):
+  for seed, (inc, sr) in enumerate([(1.0, 0.4), (0.5, 0.2)]):
+    _summary(table2.run_dir(tmp_path, "160x120", "disagg", seed), inc, inc == 1.0, sr)
+    _summary(table2.run_dir(tmp_path, "160x120", "dp", seed), 0.25, False, 0.1)
+  args = table2.parse(["--resolutions", "160x120", "--dp-envs", "4096", "--disagg-envs", "8400", "--seeds", "0", "1",
+                       "--out", str(tmp_path)])
+  text, rows = table2.table(args, {("160x120", "dp"): 4096, ("160x120", "disagg"): 8400})
+  assert "| 160x120 | disagg | 8400 | 2 | 0.750 +- 0.354 | 50 | 0.300 +- 0.141 |" in text
+  assert rows[0]["mode"] == "dp" and rows[0]["full_adr_percent"] == 0.0
+
+
+def test_an_impossible_split_and_a_missing_run_are_refused(tmp_path):
+  with pytest.raises(ValueError, match="10 envs in disagg on 4 GPUs: must be divisible by its 3"):
+    table2.topology("disagg", 10, 4)
+  assert table2.topology("dp", 4096, 4) == ["--sims", "0", "--learners", "4", "--num-envs", "1024"]
+  assert table2.topology("disagg", 8400, 4) == ["--sims", "3", "--num-envs", "2800"]
+  args = table2.parse(["--resolutions", "160x120", "--dp-envs", "8", "--disagg-envs", "9", "--seeds", "0",
+                       "--out", str(tmp_path)])
+  with pytest.raises(ValueError, match="no summary.json"):
+    table2.table(args, {("160x120", "dp"): 8})
+
+
+def test_the_table2_protocol_runs_dp_and_disaggregated_tiny_runs_on_cpu(tmp_path):
+  """Two `disagg train` launches of two ranks each (about 1.5 min on two cores: process start-up and the
+  simulators' build dominate, a toy task is hardly faster)."""
+  done = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path)], capture_output=True,
+                        text=True, timeout=600)
+  assert done.returncode == 0, done.stderr[-3000:]
+  assert "| 80x60 | dp | 4 | 1 |" in done.stdout and "| 80x60 | disagg | 4 | 1 |" in done.stdout
+  rows = json.loads((tmp_path / "table.json").read_text())
+  assert [r["mode"] for r in rows] == ["dp", "disagg"] and all(len(r["adr_inc"]) == 1 for r in rows)
+  for mode in ("dp", "disagg"):
+    assert (tmp_path / "80x60" / mode / "seed0" / "last.pt").is_file()
