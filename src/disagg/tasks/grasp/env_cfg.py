@@ -226,6 +226,7 @@ def _rewards(task: GraspTaskCfg) -> dict[str, RewardTermCfg]:
 
 
 def _events(task: GraspTaskCfg, ranges: RandRanges, randomize: bool) -> dict[str, EventTermCfg]:
+  """The task's event terms at `ranges` (camera jitter only when `randomize`)."""
   t = task.table
   spawn = (t.center[0], t.center[1], t.top + t.drop_height)
   camera_names = () if task.kind == "state" else tuple(
