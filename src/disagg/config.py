@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Literal
@@ -35,8 +36,9 @@ class TaskSelect:
   """Folder of OBJ/STL meshes to grasp instead of the procedural set."""
   action: Literal["joint", "palm"] | None = None
   """Action space: 'joint' (23-D) or 'palm' (11-D palm pose + synergies); default: the task's."""
-  env: GraspTaskCfg | None = None
-  """Every other task knob (e.g. --env.camera.noise.dropout-prob 0.1); its kind follows --task."""
+  env: GraspTaskCfg = field(default_factory=GraspTaskCfg)
+  """Every other task knob (e.g. --env.camera.noise.dropout-prob 0.1); its kind follows --task. (Not
+  optional: under mjlab's AvoidSubcommands an optional default of None would leave no --env.* flags.)"""
 
   def resolved_task_cfg(self) -> GraspTaskCfg | None:
     """The grasp-task config with the top-level overrides applied (None for other tasks); checks them."""
@@ -47,14 +49,13 @@ class TaskSelect:
     if self.num_envs < 1:
       raise ValueError(f"--num-envs {self.num_envs}: must be >= 1")
     if self.task not in GRASP_TASKS:
-      given = [f for f in ("resolution", "objects", "action", "env") if getattr(self, f) is not None]
+      given = [f for f in ("resolution", "objects", "action") if getattr(self, f) is not None]
+      given += ["env"] if self.env != GraspTaskCfg(kind=self.env.kind) else []
       if given:
         raise ValueError(f"--{given[0]} applies to the grasp tasks only, not to --task {self.task}")
       return None
-    cfg = task_cfg(self.task)
-    if self.env is not None:
-      self.env.kind = cfg.kind
-      cfg = self.env
+    kind = task_cfg(self.task).kind
+    cfg = replace(copy.deepcopy(self.env), kind=kind)
     if self.resolution is not None:
       cfg.camera.resolution = self.resolution
     parse_resolution(cfg.camera.resolution)
@@ -66,7 +67,21 @@ class TaskSelect:
 
 
 @dataclass
-class PlayCfg(TaskSelect):
+class ViewCfg(TaskSelect):
+  """What `play` and `eval` share: where their pictures go and how they are made."""
+
+  out: Path = Path("out/play")
+  """Folder for frames.png (a grid of several worlds) and video.mp4 (one world)."""
+  grid_worlds: int = 8
+  """Worlds shown in the frame grid (at most num_envs)."""
+  video_fps: int = 30
+  """Frame rate of the video (one frame every 60/video_fps policy steps)."""
+  num_envs: int = field(default=8)
+  """Parallel environments (worlds)."""
+
+
+@dataclass
+class PlayCfg(ViewCfg):
   """`disagg play`: step a task with zero, random or scripted actions and save what its cameras see."""
 
   steps: int = 120
@@ -76,14 +91,22 @@ class PlayCfg(TaskSelect):
   actions: Literal["zero", "random", "oracle"] = "random"
   """Actions to send: all zeros, uniform in [-1, 1], or the scripted grasp (palm actions; about 7 s of
   steps, e.g. --steps 480)."""
-  out: Path = Path("out/play")
-  """Folder for frames.png (a grid of several worlds) and video.mp4 (one world)."""
-  grid_worlds: int = 8
-  """Worlds shown in the frame grid (at most num_envs)."""
-  video_fps: int = 30
-  """Frame rate of the video (one frame every 60/video_fps policy steps)."""
-  num_envs: int = field(default=8)
-  """Parallel environments (worlds)."""
+
+
+@dataclass
+class EvalCfg(ViewCfg):
+  """`disagg eval`: episodes of a policy (or scripted actions) at an ADR level, with the success figures."""
+
+  checkpoint: Path | None = None
+  """A `disagg train` checkpoint: its policy (deterministic), its ADR level for --adr current."""
+  actions: Literal["policy", "zero", "random", "oracle"] = "policy"
+  """The checkpoint's policy, or zeros, uniform noise in [-1, 1], the scripted grasp (palm actions)."""
+  episodes: int = 64
+  """Episodes to evaluate (at least; every env runs the same number, ceil(episodes / num_envs))."""
+  adr: str = "terminal"
+  """Randomization ranges: 'terminal', 'current' (the checkpoint's ADR level) or an ADR progress in [0, 1]."""
+  out: Path = Path("out/eval")
+  """Folder for results.json, frames.png and video.mp4."""
 
 
 @dataclass
