@@ -335,6 +335,8 @@ FAULTY_SIM = textwrap.dedent("""
       return {"proprio": torch.zeros(N, 2)}
     def step(self, actions):
       self.steps += 1
+      if case == "step" and self.steps == 2:
+        raise RuntimeError("the step broke")
       time.sleep({1: 2.0, 2: 4.0}.get(self.steps, 0.0) if case == "slow" else 0.0)  # the first step too; not the second
       z = torch.zeros(N, dtype=torch.bool)
       return StepBatch(obs={"proprio": torch.zeros(N, 2)}, reward=torch.zeros(N), terminated=z, truncated=z,
@@ -346,8 +348,9 @@ FAULTY_SIM = textwrap.dedent("""
     wire.pack_step = lambda views, spec, batch, step: pack(views, spec, batch, step + 1)
   try:
     if rank == 0:
-      envs = RemoteEnvs((1,), "cpu", "cpu", step_timeout=1.0, start_timeout=10.0)
-      for i in range(2):
+      envs = RemoteEnvs((1,), "cpu", "cpu", step_timeout=1.0, start_timeout=10.0,
+                        defer_status=os.environ.get("DEFER") == "1")
+      for i in range(4 if case == "step" else 2):
         envs.step(torch.zeros(N, 1))
         print("stepped", i)
     else:
@@ -368,3 +371,13 @@ def test_simulator_faults_reach_the_learner_naming_the_rank(run_ranks, case, nam
   outs, _ = run_ranks(FAULTY_SIM, CASE=case)
   assert f"learner: {named}" in outs[0][0], outs[0]
   assert ("stepped 0" in outs[0][0]) == (case == "slow"), "the reset and first step have the start timeout"
+
+
+@pytest.mark.parametrize("defer", ["0", "1"])
+def test_a_step_error_reaches_the_learner_with_deferred_status_checks(run_ranks, defer):
+  """With the status read one step late (as when messages land in GPU memory) a sim's error still ends
+  the run with its own text, one step later than when read at once."""
+  outs, _ = run_ranks(FAULTY_SIM, CASE="step", DEFER=defer)
+  out = outs[0][0]
+  assert "learner: sim rank 1 failed: RuntimeError: the step broke" in out, outs[0]
+  assert "stepped 0" in out and ("stepped 1" in out) == (defer == "1") and "stepped 2" not in out, out

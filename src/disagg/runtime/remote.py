@@ -8,8 +8,12 @@ an error, dies, sends nothing within the step timeout (the start timeout for the
 and the first step), or a step other than the one expected, raises `SimulatorError` naming its rank, so
 the learner can checkpoint and exit instead of hanging.
 
-Per phase step the host touches the messages once: one status check over all the phase's sims (host
-memory under gloo: no device wait). Headers are written with fills, actions with one copy for all sims;
+Per phase step the host touches the messages once: one status check over all the phase's sims. Under
+gloo the messages are in host memory and it is immediate; when they land in GPU memory (NCCL) the status
+words and error texts are copied to pinned host memory without waiting and checked at the phase's next
+step (or on a fault), so the host never waits for the device. The cost: a step whose message reports an
+error is seen one step late, after its stale fields went into the rollout; the run then stops with the
+sim's own error text. Headers are written with fills, actions with one copy for all sims;
 buffers the transport writes in host memory for a GPU learner are pinned.
 """
 
@@ -34,9 +38,12 @@ class SimulatorError(EnvGroupError):
 
 class RemoteEnvs(EnvGroup):
   def __init__(self, sim_ranks: tuple[int, ...], device, comm_device, step_timeout: float, phases: int = 1,
-               start_timeout: float | None = None) -> None:
+               start_timeout: float | None = None, defer_status: bool | None = None) -> None:
+    """`defer_status`: check each step's status words one step later, from an asynchronous host copy, so
+    that reading them never waits for the device (default: when the messages land in GPU memory)."""
     self.sim_ranks, self.device, self.phases = tuple(sim_ranks), torch.device(device), phases
     self.comm_device = torch.device(comm_device)
+    self.defer_status = self.comm_device.type != "cpu" if defer_status is None else defer_status
     self.step_timeout = timedelta(seconds=step_timeout)
     self.timeout = timedelta(seconds=start_timeout or step_timeout)  # until every phase's first step is in
     self._starting = set(range(phases))  # the phases whose first step is still to come
@@ -54,6 +61,13 @@ class RemoteEnvs(EnvGroup):
     self.adr = (0, 0)  # (level, increments) sent with every action message; increments 0: no ADR
     self._sends: list[list] = [[] for _ in range(phases)]
     self._recvs: list[list] = [[] for _ in range(phases)]
+    # Per phase, the status (headers and error texts) of the last step received and not yet checked: host
+    # copies made without waiting, and the event after which they are complete.
+    pin_status = self.defer_status and self.comm_device.type == "cuda"
+    self._status = [{name: torch.empty_like(self.fields[name][0, p::phases], device="cpu").pin_memory()
+                     if pin_status else torch.empty_like(self.fields[name][0, p::phases], device="cpu")
+                     for name in ("header", "error")} for p in range(phases)]
+    self._status_pending: list[tuple | None] = [None] * phases  # (expected step, event or None)
     for p in range(phases):  # each sim sends its phases' reset observations first, into slot 0
       self._post_receive(p, 0)
     for p in range(phases):
@@ -90,6 +104,8 @@ class RemoteEnvs(EnvGroup):
     self.fields = {name: ring.field(name) for name in ring.layout.fields}
 
   def _fault(self, rank: int, what: str, err: Exception) -> SimulatorError:
+    for phase in range(self.phases):  # a sim that reported an error a step ago and stopped: its own words
+      self._check_staged(phase)
     return SimulatorError(f"sim rank {rank}: no {what} within {self.timeout.total_seconds():g} s "
                           f"(it crashed or hangs): {str(err).splitlines()[0][:300]}")
 
@@ -117,16 +133,45 @@ class RemoteEnvs(EnvGroup):
                           for b in self._blocks_of(phase)]
 
   def _check_errors(self, phase: int, slot: int) -> None:
-    """One read of the phase's status words (not one per sim); the failed sims' texts only on failure."""
-    headers = self.fields["header"][slot, phase::self.phases]  # [sims, 4] int64
-    expected = self.steps[phase]
+    """The phase's status at `slot`, now."""
+    blocks = slice(phase, None, self.phases)
+    self._check_status(phase, self.fields["header"][slot, blocks], self.fields["error"][slot, blocks],
+                       self.steps[phase])
+
+  def _stage_status(self, phase: int, slot: int) -> None:
+    """Copy the phase's status at `slot` to the host without waiting; `_check_staged` reads it later."""
+    self._check_staged(phase)
+    blocks = slice(phase, None, self.phases)
+    for name, host in self._status[phase].items():
+      host.copy_(self.fields[name][slot, blocks], non_blocking=True)
+    event = None
+    if self.comm_device.type == "cuda":
+      event = torch.cuda.Event()
+      event.record()
+    self._status_pending[phase] = (self.steps[phase], event)
+
+  def _check_staged(self, phase: int) -> None:
+    """Check the phase's staged status, if any (its copy is long done: a step has passed since). A failed
+    one stays staged, so every later fault reports the sim's own error again."""
+    pending = self._status_pending[phase]
+    if pending is None:
+      return
+    expected, event = pending
+    if event is not None:
+      event.synchronize()
+    self._check_status(phase, self._status[phase]["header"], self._status[phase]["error"], expected)
+    self._status_pending[phase] = None
+
+  def _check_status(self, phase: int, headers: torch.Tensor, errors: torch.Tensor, expected: int) -> None:
+    """One read of the phase's status words (not one per sim); the failed sims' texts only on failure.
+    `headers` [sims, words], `errors` [sims, bytes]."""
     if not bool(((headers[:, 0] != wire.STATUS_OK) | (headers[:, 1] != expected)).any()):
       return
-    for b in self._blocks_of(phase):
-      error = wire.read_error({"header": self.fields["header"][slot, b], "error": self.fields["error"][slot, b]})
+    for i, b in enumerate(self._blocks_of(phase)):
+      error = wire.read_error({"header": headers[i], "error": errors[i]})
       if error is not None:
         raise SimulatorError(f"sim rank {self._rank_of(b)} failed: {error}")
-      step = int(self.fields["header"][slot, b, 1])
+      step = int(headers[i, 1])
       if step != expected:
         raise SimulatorError(f"sim rank {self._rank_of(b)}: sent step {step} of phase {phase}, expected {expected} "
                              f"(a message was lost or repeated)")
@@ -182,7 +227,10 @@ class RemoteEnvs(EnvGroup):
     slot = self._slot(self.steps[phase])
     try:
       self._wait(self._recvs[phase], "step message")
-      self._check_errors(phase, slot)
+      if self.defer_status and phase not in self._starting:
+        self._stage_status(phase, slot)  # checks the previous step's, copied while this one was in flight
+      else:
+        self._check_errors(phase, slot)
     finally:
       self._wait(self._sends[phase], "acceptance of its actions")
     if self.present is None:
