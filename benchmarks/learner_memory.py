@@ -43,7 +43,7 @@ import torch
 from disagg.envs.spec import EnvSpec, ObsSpec, bits
 from disagg.rl import ModelCfg, Policy, PPOCfg
 from disagg.rl.learner import default_groups
-from disagg.rl.ppo import PPO
+from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES, PPO
 from disagg.rl.storage import RolloutStorage
 
 RESOLUTIONS = {"80x60": (60, 80), "160x120": (120, 160), "320x240": (240, 320)}
@@ -287,7 +287,7 @@ def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--device", default="cpu")
   parser.add_argument("--sizes", type=int, nargs=2, default=(16, 32), help="mini-batch envs of the slope")
-  parser.add_argument("--num-minibatches", type=int, default=PPOCfg.num_minibatches)
+  parser.add_argument("--num-minibatches", type=int, default=DEFAULT_NUM_MINIBATCHES)
   parser.add_argument("--horizon", type=int, default=PPOCfg.horizon)
   parser.add_argument("--encoder-chunk", type=int, default=2,
                       help="frames per recompute chunk of the table's lean path")

@@ -69,11 +69,36 @@ def test_ppo_solves_pixel_reach_which_needs_the_cnn(seed):
   assert final > -3.0, f"an image-blind policy scores about -6.1 per 8-step episode; got {final:.3f}"
 
 
-@pytest.mark.parametrize("bad", [{"num_minibatches": 0}, {"num_minibatches": 1000}])
-def test_bad_minibatch_counts_are_refused(bad):
-  learner = Learner(MemoryEnvs(8), LearnerCfg(ppo=PPOCfg(horizon=6, seq_len=6, **bad), model=small_model()), "cpu")
-  with pytest.raises(ValueError, match="--ppo.num-minibatches"):
-    learner.iterate(1)
+@pytest.mark.parametrize("bad, match", [
+  ({"num_minibatches": 0}, "--ppo.num-minibatches 0: must lie in"),
+  ({"num_minibatches": 1000}, "--ppo.num-minibatches 1000: must lie in"),
+  ({"minibatch_samples": 9}, "--ppo.minibatch-samples 9: must be a positive multiple of the horizon 6"),
+  ({"minibatch_samples": 0}, "--ppo.minibatch-samples 0: must be a positive multiple"),
+  ({"minibatch_samples": 18}, "--ppo.minibatch-samples 18: 3 envs per mini-batch must divide the 8 envs"),
+  ({"minibatch_samples": 60}, "--ppo.minibatch-samples 60: 10 envs per mini-batch must divide the 8 envs"),
+  ({"minibatch_samples": 12, "num_minibatches": 4}, "give one of them"),
+])
+def test_bad_minibatch_splits_are_refused_before_the_first_rollout(bad, match):
+  with pytest.raises(ValueError, match=match):
+    Learner(MemoryEnvs(8), LearnerCfg(ppo=PPOCfg(horizon=6, seq_len=6, **bad), model=small_model()), "cpu")
+
+
+@pytest.mark.parametrize("actor_rnn_hidden", [64, 0])
+def test_a_fixed_sample_count_updates_as_the_mini_batch_count_it_describes(actor_rnn_hidden):
+  """8 envs x 6 steps in 4 mini-batches = mini-batches of 12 samples (2 envs' rollouts): the same update."""
+  def flat(learner):
+    return torch.cat([p.detach().flatten() for p in learner.policy.parameters()])
+
+  weights = []
+  for split in ({"num_minibatches": 4}, {"minibatch_samples": 12}):
+    ppo = PPOCfg(horizon=6, seq_len=3, epochs=2, **split)
+    model = small_model(actor_rnn_hidden=actor_rnn_hidden, critic_rnn_hidden=actor_rnn_hidden)
+    learner = Learner(MemoryEnvs(8, seed=0), LearnerCfg(ppo=ppo, model=model), "cpu", seed=0)
+    initial = flat(learner)
+    learner.iterate(2)
+    weights.append(flat(learner))
+    assert not torch.equal(weights[-1], initial), "the update must move the weights"
+  torch.testing.assert_close(weights[0], weights[1], rtol=0, atol=0)
 
 
 class ScriptedEnvs(EnvGroup):

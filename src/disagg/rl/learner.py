@@ -126,6 +126,7 @@ class Learner:
     images = tuple(s.name for s in spec.obs if s.is_image)
     actor, critic = default_groups(spec.names, images)
     self.policy = Policy(spec, cfg.model, cfg.actor_groups or actor, cfg.critic_groups or critic).to(self.device)
+    cfg.ppo.minibatches(spec.num_envs)  # a split that cannot be made is refused before the first rollout
     self.ppo = PPO(self.policy, cfg.ppo, self.device, collective)
     groups = tuple(dict.fromkeys((*self.policy.actor_groups, *self.policy.critic_groups)))
     cores = {"actor": self.policy.actor_core, "critic": self.policy.critic_core}

@@ -21,6 +21,8 @@ from disagg.rl.storage import RolloutStorage
 
 STAT_KEYS = ("loss/policy", "loss/value", "loss/bounds", "entropy", "kl", "clip_fraction")
 """What `PPO.update` reports, each its mean over the mini-batches."""
+DEFAULT_NUM_MINIBATCHES = 4
+"""Mini-batches per epoch when neither `num_minibatches` nor `minibatch_samples` is given."""
 
 
 @dataclass
@@ -33,8 +35,10 @@ class PPOCfg:
   """Truncated-BPTT sequence length (a divisor of the horizon)."""
   epochs: int = 4
   """Passes over the rollout per iteration."""
-  num_minibatches: int = 4
-  """Mini-batches per epoch, split by environment."""
+  num_minibatches: int | None = None
+  """Mini-batches per epoch, split by env (a fraction of the envs each); None: 4 unless minibatch_samples is set."""
+  minibatch_samples: int | None = None
+  """Or a fixed count of samples per mini-batch: horizon x a divisor of the envs (DextrAH: 16384 = 1024 x 16)."""
   clip: float = 0.2
   """Ratio and value clip (epsilon)."""
   gamma: float = 0.998
@@ -71,6 +75,26 @@ class PPOCfg:
   """Standardize advantages over the whole rollout."""
   clip_actions: float = 1.0
   """Actions sent to the envs are clipped to +- this (0: no clip)."""
+
+  def minibatches(self, num_envs: int) -> int:
+    """Mini-batches per epoch for `num_envs` envs (one learner's), from whichever of the two decides."""
+    if self.num_minibatches is not None and self.minibatch_samples is not None:
+      raise ValueError(f"--ppo.num-minibatches {self.num_minibatches} with --ppo.minibatch-samples "
+                       f"{self.minibatch_samples}: give one of them")
+    if self.minibatch_samples is None:
+      count = DEFAULT_NUM_MINIBATCHES if self.num_minibatches is None else self.num_minibatches
+      if not 1 <= count <= num_envs:
+        raise ValueError(f"--ppo.num-minibatches {count}: must lie in [1, num_envs={num_envs}]")
+      return count
+    samples, horizon = self.minibatch_samples, self.horizon
+    if samples < 1 or samples % horizon:
+      raise ValueError(f"--ppo.minibatch-samples {samples}: must be a positive multiple of the horizon "
+                       f"{horizon} (a mini-batch holds whole env rollouts)")
+    envs = samples // horizon
+    if envs > num_envs or num_envs % envs:
+      raise ValueError(f"--ppo.minibatch-samples {samples}: {envs} envs per mini-batch must divide the "
+                       f"{num_envs} envs (accepted: {horizon} x a divisor of {num_envs})")
+    return num_envs // envs
 
 
 class PPO:
@@ -149,11 +173,12 @@ class PPO:
     sums = torch.zeros(len(STAT_KEYS), device=self.lr.device)  # [stats] float32
     count = 0
     recurrent = self.policy.recurrent
+    num_minibatches = cfg.minibatches(storage.num_envs)
     for _ in range(cfg.epochs):
       if recurrent:
-        batches = (storage.sequences(ids) for ids in storage.minibatch_envs(cfg.num_minibatches, generator))
+        batches = (storage.sequences(ids) for ids in storage.minibatch_envs(num_minibatches, generator))
       else:
-        batches = (storage.samples(ids) for ids in storage.minibatch_samples(cfg.num_minibatches, generator))
+        batches = (storage.samples(ids) for ids in storage.minibatch_samples(num_minibatches, generator))
       for batch in batches:
         mean, value = self.evaluate(batch)
         dist = self.distribution(mean)
