@@ -25,32 +25,25 @@ slope does not depend on it) and prints what the model's default chunk adds as a
   python benchmarks/learner_memory.py --check           # + the goal ratio by a second method (torch.profiler)
   python benchmarks/learner_memory.py --device cuda     # the table with max_memory_allocated
 
-Other scripts call `measure(resolution, envs, lean, device)` (see its docstring).
+Its measuring core is `disagg.capacity.measure` (which `disagg plan` uses); other scripts call
+`measure(resolution, envs, lean, device)` here (see its docstring).
 """
 
 from __future__ import annotations
 
 import argparse
-import gc
-import json
 import os
-import subprocess
-import sys
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
-from disagg.envs.spec import EnvSpec, ObsSpec, bits
-from disagg.rl import ModelCfg, Policy, PPOCfg
-from disagg.rl.learner import default_groups
-from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES, PPO
-from disagg.rl.storage import RolloutStorage
+from disagg.capacity.measure import LAYOUTS, in_child, run_learner, spec_to_json
+from disagg.envs.spec import EnvSpec, ObsSpec
+from disagg.rl import ModelCfg, PPOCfg
+from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES
 
 RESOLUTIONS = {"80x60": (60, 80), "160x120": (120, 160), "320x240": (240, 320)}
 PROPRIO, PRIVILEGED, ACTIONS = 75, 50, 11  # the Depth grasp task's group sizes
-LAYOUTS = ("ours", "peers")
-MMAP_THRESHOLD = 65536
-"""Bytes from which glibc maps each block on its own (fixed, so freed blocks go back to the system)."""
 MIB = 2 ** 20
 
 
@@ -60,173 +53,19 @@ def depth_spec(num_envs: int, height: int, width: int, image_dtype: str = "uint1
                  action_dim=ACTIONS, num_envs=num_envs, episode_length=600)
 
 
-def _fill(x: torch.Tensor) -> None:
-  """Touch every page with plausible values (depth in millimetres)."""
-  if x.dtype == torch.uint16:
-    bits(x).random_(500, 1300)
-  elif x.is_floating_point():
-    x.normal_()
-
-
-class _Learner:
-  """The paper's policy, PPO and one layout's storage for `envs` envs; `batch(b)` gives a mini-batch of b
-  envs' sequences the way that layout builds it."""
-
-  def __init__(self, layout: str, resolution: str, envs: int, lean: bool, encoder_chunk: int | None,
-               horizon: int, device) -> None:
-    height, width = RESOLUTIONS[resolution]
-    spec = depth_spec(envs, height, width, "uint16" if layout == "ours" else "float32")
-    model = ModelCfg(recompute_encoder=lean and layout == "ours")
-    if encoder_chunk is not None:
-      model.encoder_chunk = encoder_chunk
-    torch.manual_seed(0)
-    actor, critic = default_groups(spec.names, ("depth",))
-    self.policy = Policy(spec, model, actor, critic).to(device)
-    self.ppo = PPO(self.policy, PPOCfg(horizon=horizon, seq_len=horizon), device)
-    cores = {"actor": self.policy.actor_core, "critic": self.policy.critic_core}
-    shapes = {k: (c.layers, c.hidden) for k, c in cores.items()}
-    # Peers keep a state at every step: sequences of length 1 in our storage's terms.
-    self.storage = RolloutStorage(spec, spec.names, horizon, horizon if layout == "ours" else 1, shapes, device)
-    self.padded = {g: torch.empty(horizon, envs, *spec.group(g).shape, device=device)  # [H, N, ...] float32
-                   for g in spec.names} if layout == "peers" else {}
-    for t in (*self.storage.tensors(), *self.padded.values()):
-      _fill(t)
-    self.layout, self.device = layout, torch.device(device)
-
-  def storage_bytes(self) -> int:
-    return self.storage.nbytes() + sum(t.numel() * t.element_size() for t in self.padded.values())
-
-  def batch(self, b: int) -> dict:
-    if self.layout == "ours":
-      return self.storage.sequences(torch.arange(b, device=self.device))
-    s = self.storage
-    first = {core: (h[0][:, :b].clone(), c[0][:, :b].clone()) for core, (h, c) in s.states.items()}
-    return {"obs": {g: x[:, :b] for g, x in self.padded.items()}, "starts": s.starts[:, :b], "states": first,
-            "actions": s.actions[:, :b], "advantages": s.advantages[:, :b]}
-
-  def step(self, b: int) -> None:
-    """One mini-batch of b envs: gather, forward, PPO's surrogate and value loss, backward."""
-    self.ppo.optimizer.zero_grad(set_to_none=True)
-    batch = self.batch(b)
-    mean, value = self.ppo.evaluate(batch)
-    log_prob = self.ppo.distribution(mean).log_prob(batch["actions"]).sum(-1)
-    (-(log_prob * batch["advantages"]).mean() + value.square().mean()).backward()
-
-  def warm_up(self) -> None:
-    """Adam's moments exist before the measured step, as in any iteration but the first, and one env's
-    single step has run the kernels once (a whole mini-batch of one env costs as much as any: the LSTM's
-    per-step weight gradients dominate the time on CPU)."""
-    obs = {g: x[0, 0, :1] for g, x in self.storage.obs.items()}
-    starts = torch.ones(1, dtype=torch.bool, device=self.device)
-    mean, value, _ = self.policy.act(obs, self.policy.initial_state(1, self.device), starts)
-    (mean.sum() + value.sum()).backward()
-    self.ppo.optimizer.step()
-    self.ppo.optimizer.zero_grad(set_to_none=True)
-
-
-def _resident(field: str) -> int:
-  """VmRSS or VmHWM of this process, bytes."""
-  with open("/proc/self/status") as f:
-    for line in f:
-      if line.startswith(field + ":"):
-        return int(line.split()[1]) * 1024
-  raise RuntimeError(f"/proc/self/status has no {field}: the CPU method needs Linux")
-
-
-def _settle(learner: _Learner) -> None:
-  """Free the last step's gradients before a baseline: every step then allocates its own (a fixed cost)."""
-  learner.ppo.optimizer.zero_grad(set_to_none=True)
-  gc.collect()
-
-
-def _cpu_peak(learner: _Learner, b: int) -> int:
-  _settle(learner)
-  before = _resident("VmRSS")
-  with open("/proc/self/clear_refs", "w") as f:  # resets VmHWM to the current resident memory
-    f.write("5")
-  learner.step(b)
-  return _resident("VmHWM") - before
-
-
-def _profiler_peak(learner: _Learner, b: int) -> int:
-  """Largest sum of live tensor bytes during the step, from torch.profiler's allocation timeline."""
-  from torch.profiler import ProfilerActivity, profile
-  from torch.profiler._memory_profiler import Action
-
-  _settle(learner)
-  with profile(activities=[ProfilerActivity.CPU], profile_memory=True, record_shapes=True, with_stack=True) as prof:
-    learner.step(b)
-  live = peak = 0
-  for _, action, _, size in prof._memory_profile().timeline:
-    if action == Action.CREATE:
-      live += size
-      peak = max(peak, live)
-    elif action == Action.DESTROY:
-      live -= size
-  return peak
-
-
-def _cuda_peak(learner: _Learner, b: int) -> tuple[int, int]:
-  """(mini-batch peak above what was allocated before it, absolute peak) in bytes."""
-  _settle(learner)
-  torch.cuda.synchronize(learner.device)
-  before = torch.cuda.memory_allocated(learner.device)
-  torch.cuda.reset_peak_memory_stats(learner.device)
-  learner.step(b)
-  torch.cuda.synchronize(learner.device)
-  peak = torch.cuda.max_memory_allocated(learner.device)
-  return peak - before, peak
-
-
-def _run(layout: str, resolution: str, envs: int, lean: bool, device: str, encoder_chunk: int | None,
-         horizon: int, num_minibatches: int, method: str) -> dict:
-  """This process's measurement of one setting: a mini-batch of envs / num_minibatches envs."""
-  learner = _Learner(layout, resolution, envs, lean, encoder_chunk, horizon, device)
-  learner.warm_up()
-  b = max(envs // num_minibatches, 1)
-  out = {"layout": layout, "resolution": resolution, "envs": envs, "minibatch_envs": b, "lean": lean,
-         "encoder_chunk": learner.policy.encoders["depth"].cfg.encoder_chunk, "device": device,
-         "storage_bytes": learner.storage_bytes()}
-  if torch.device(device).type == "cuda":
-    out["minibatch_peak_bytes"], out["peak_bytes"] = _cuda_peak(learner, b)
-    out["method"] = "cuda max_memory_allocated"
-  else:
-    out["minibatch_peak_bytes"] = _profiler_peak(learner, b) if method == "profiler" else _cpu_peak(learner, b)
-    out["peak_bytes"] = out["storage_bytes"] + out["minibatch_peak_bytes"]
-    out["method"] = "torch.profiler live tensors, fresh process" if method == "profiler" else "peak RSS, fresh process"
-  out["peak_bytes_per_env"] = out["peak_bytes"] / envs
-  return out
-
-
-def _measure(threads: int | None = None, **args) -> dict:
-  """`_run` in this process on CUDA, in a fresh one on CPU (with `threads` intra-op threads if given)."""
-  if torch.device(args["device"]).type == "cuda":
-    out = _run(**args)
-    torch.cuda.empty_cache()
-    return out
-  env = os.environ | {"MALLOC_MMAP_THRESHOLD_": str(MMAP_THRESHOLD)}
-  if threads is not None:
-    env |= {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
-  done = subprocess.run([sys.executable, __file__, "--child", json.dumps(args)], env=env, capture_output=True,
-                        text=True)
-  if done.returncode != 0:
-    raise RuntimeError(f"measuring {args} failed:\n{done.stderr[-4000:]}")
-  return json.loads(done.stdout.strip().splitlines()[-1])
-
-
 def measure(resolution: str, envs: int, lean: bool, device: str = "cpu", layout: str = "ours",
             encoder_chunk: int | None = None, horizon: int = 16, num_minibatches: int = 4,
-            method: str = "rss") -> dict:
+            method: str = "rss", threads: int | None = None) -> dict:
   """Peak learner memory of `envs` envs at `resolution` ('80x60', '160x120', '320x240') for one PPO
   mini-batch of envs / num_minibatches envs over `horizon` steps, the paper's depth model.
 
   `lean`: our encoder recomputed in chunks of `encoder_chunk` frames (None: the model's default) instead of
   keeping its activations; `layout`: 'ours' or 'peers' (peers are never lean). On CUDA it runs in this
   process: 'peak_bytes' is `max_memory_allocated` over the mini-batch (weights, Adam, gradients, storage
-  and the step's peak), 'peak_bytes_per_env' that / envs. On CPU it runs in a fresh process, and
-  'peak_bytes' is the storage plus the mini-batch's peak resident memory (`method` 'rss') or peak live
-  tensor bytes (`method` 'profiler'). Also returns 'storage_bytes', 'minibatch_peak_bytes' (above what
-  was allocated before the step), 'minibatch_envs', 'method'.
+  and the step's peak), 'peak_bytes_per_env' that / envs. On CPU it runs in a fresh process (with `threads`
+  intra-op threads if given), and 'peak_bytes' is the storage plus the mini-batch's peak resident memory
+  (`method` 'rss') or peak live tensor bytes (`method` 'profiler'). Also returns 'storage_bytes',
+  'minibatch_peak_bytes' (above what was allocated before the step), 'minibatch_envs', 'method'.
   """
   if resolution not in RESOLUTIONS:
     raise ValueError(f"resolution {resolution}: must be one of {', '.join(RESOLUTIONS)}")
@@ -234,8 +73,19 @@ def measure(resolution: str, envs: int, lean: bool, device: str = "cpu", layout:
     raise ValueError(f"layout {layout}: must be one of {', '.join(LAYOUTS)}")
   if envs < 1:
     raise ValueError(f"envs {envs}: must be >= 1")
-  return _measure(layout=layout, resolution=resolution, envs=envs, lean=lean, device=device,
-                  encoder_chunk=encoder_chunk, horizon=horizon, num_minibatches=num_minibatches, method=method)
+  height, width = RESOLUTIONS[resolution]
+  spec = depth_spec(envs, height, width, "uint16" if layout == "ours" else "float32")
+  model = {"recompute_encoder": lean and layout == "ours"}
+  if encoder_chunk is not None:
+    model["encoder_chunk"] = encoder_chunk
+  args = dict(layout=layout, spec=spec_to_json(spec), model=model, envs=envs, device=device, horizon=horizon,
+              seq_len=horizon, minibatch_envs=max(envs // num_minibatches, 1), method=method)
+  if torch.device(device).type == "cuda":
+    out = run_learner(**args)
+    torch.cuda.empty_cache()
+  else:
+    out = in_child({"kind": "learner"} | args, threads)
+  return out | {"layout": layout, "resolution": resolution, "lean": lean}
 
 
 def per_env(resolution: str, layout: str, lean: bool, args, method: str = "rss",
@@ -248,10 +98,9 @@ def per_env(resolution: str, layout: str, lean: bool, args, method: str = "rss",
   runs = [(small, chunk), (large, chunk)] + ([(small, ModelCfg.encoder_chunk)] if default_chunk else [])
   threads = max(1, (os.cpu_count() or 1) // args.jobs)
   with ThreadPoolExecutor(args.jobs) as pool:
-    rows = list(pool.map(lambda run: _measure(
-      threads, layout=layout, resolution=resolution, envs=run[0] * args.num_minibatches, lean=lean,
-      device=args.device, encoder_chunk=run[1], horizon=args.horizon, num_minibatches=args.num_minibatches,
-      method=method), runs))
+    rows = list(pool.map(lambda run: measure(
+      resolution, run[0] * args.num_minibatches, lean, args.device, layout, run[1], args.horizon,
+      args.num_minibatches, method, threads), runs))
   peaks = [r["minibatch_peak_bytes"] for r in rows]
   slope = (peaks[1] - peaks[0]) / (large - small)
   storage = rows[0]["storage_bytes"] / rows[0]["envs"]
@@ -296,11 +145,7 @@ def main() -> None:
   parser.add_argument("--no-table", action="store_true", help="skip the peak-RSS table (with --check: only the check)")
   parser.add_argument("--jobs", type=int, default=2, help="CPU settings measured at once (their processes share "
                       "the cores; OpenMP threads spin where cores are oversubscribed)")
-  parser.add_argument("--child", help=argparse.SUPPRESS)
   args = parser.parse_args()
-  if args.child:
-    print(json.dumps(_run(**json.loads(args.child))))
-    return
   if args.jobs < 1:
     raise ValueError(f"--jobs {args.jobs}: must be >= 1")
   if not 1 <= args.sizes[0] < args.sizes[1]:

@@ -1,0 +1,303 @@
+"""What one env costs on each side, measured by peaks (never a count of saved tensors), and how fast.
+
+Learner: one PPO mini-batch (gather its sequences, forward and backward of the policy over its L x B frames)
+on top of the storage. On CUDA its peak is `torch.cuda.max_memory_allocated` above what is allocated before
+the step. On CPU each setting runs in a fresh process that reads its peak resident memory (VmHWM, reset just
+before the step through /proc/self/clear_refs) above its resident memory just before; glibc unmaps freed
+blocks at once there (a fixed mmap threshold), so resident memory follows what is alive. A mini-batch's
+per-env cost is the slope over two mini-batch sizes (weights, gradients, allocator pools and the live
+encoder chunk cancel) and its intercept the fixed part. Storage is its tensors' bytes, weights and Adam's
+moments theirs.
+
+Simulator: a fresh process builds the env group of `envs` worlds and steps it; its memory is the peak
+resident memory above that before the env was built (CPU) or the growth of device memory in use
+(cudaMemGetInfo, which sees Warp's allocations as well as torch's); a line through two world counts splits
+it into a fixed and a per-world part.
+
+`python -m disagg.capacity.measure --child JSON` is the fresh process (JSON: {"kind": "learner" | "sim", ...}).
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+
+import torch
+
+from disagg.envs.spec import EnvSpec, ObsSpec, bits
+from disagg.rl.learner import default_groups
+from disagg.rl.models import ModelCfg, Policy
+from disagg.rl.ppo import PPO, PPOCfg
+from disagg.rl.storage import RolloutStorage
+
+LAYOUTS = ("ours", "peers")
+MMAP_THRESHOLD = 65536
+"""Bytes from which glibc maps each block on its own (fixed, so freed blocks go back to the system)."""
+ADAM_MOMENTS = 2
+"""Tensors Adam keeps per parameter beside the parameter itself."""
+
+
+def spec_to_json(spec: EnvSpec) -> dict:
+  return {"obs": [[o.name, list(o.shape), o.dtype] for o in spec.obs], "action_dim": spec.action_dim,
+          "num_envs": spec.num_envs, "episode_length": spec.episode_length}
+
+
+def spec_from_json(data: dict, num_envs: int | None = None) -> EnvSpec:
+  return EnvSpec(obs=tuple(ObsSpec(name, tuple(shape), dtype) for name, shape, dtype in data["obs"]),
+                 action_dim=data["action_dim"], num_envs=num_envs or data["num_envs"],
+                 episode_length=data["episode_length"])
+
+
+def _fill(x: torch.Tensor) -> None:
+  """Touch every page with plausible values (depth in millimetres)."""
+  if x.dtype == torch.uint16:
+    bits(x).random_(500, 1300)
+  elif x.is_floating_point():
+    x.normal_()
+
+
+class LearnerProbe:
+  """A policy, PPO and one layout's storage for `spec.num_envs` envs; `batch(b)` gives a mini-batch of b
+  envs' sequences the way that layout builds it. Peers (rsl_rl's recurrent layout): float32 observations,
+  (h, c) at every step, a padded float32 copy of every observation, mini-batches as slices of it."""
+
+  def __init__(self, layout: str, spec: EnvSpec, model: ModelCfg, horizon: int, seq_len: int, device) -> None:
+    if layout not in LAYOUTS:
+      raise ValueError(f"layout {layout}: must be one of {', '.join(LAYOUTS)}")
+    torch.manual_seed(0)
+    images = tuple(o.name for o in spec.obs if o.is_image)
+    actor, critic = default_groups(spec.names, images)
+    self.policy = Policy(spec, model, actor, critic).to(device)
+    self.ppo = PPO(self.policy, PPOCfg(horizon=horizon, seq_len=seq_len), device)
+    cores = {"actor": self.policy.actor_core, "critic": self.policy.critic_core}
+    shapes = {k: (c.layers, c.hidden) if c.lstm is not None else (0, 0) for k, c in cores.items()}
+    groups = tuple(dict.fromkeys((*actor, *critic)))
+    # Peers keep a state at every step: sequences of length 1 in our storage's terms.
+    self.storage = RolloutStorage(spec, groups, horizon, seq_len if layout == "ours" else 1, shapes, device)
+    self.padded = {g: torch.empty(horizon, spec.num_envs, *spec.group(g).shape, device=device)  # [H, N, ...]
+                   for g in groups} if layout == "peers" else {}
+    for t in (*self.storage.tensors(), *self.padded.values()):
+      _fill(t)
+    self.layout, self.device = layout, torch.device(device)
+
+  def storage_bytes(self) -> int:
+    return self.storage.nbytes() + sum(t.numel() * t.element_size() for t in self.padded.values())
+
+  def weights_bytes(self) -> int:
+    """Parameters and Adam's moments."""
+    return (1 + ADAM_MOMENTS) * sum(p.numel() * p.element_size() for p in self.policy.parameters())
+
+  def batch(self, b: int) -> dict:
+    if self.layout == "ours":
+      return self.storage.sequences(torch.arange(b, device=self.device))
+    s = self.storage
+    first = {core: (h[0][:, :b].clone(), c[0][:, :b].clone()) for core, (h, c) in s.states.items()}
+    return {"obs": {g: x[:, :b] for g, x in self.padded.items()}, "starts": s.starts[:, :b], "states": first,
+            "actions": s.actions[:, :b], "advantages": s.advantages[:, :b]}
+
+  def step(self, b: int) -> None:
+    """One mini-batch of b envs: gather, forward, PPO's surrogate and value loss, backward."""
+    self.ppo.optimizer.zero_grad(set_to_none=True)
+    batch = self.batch(b)
+    mean, value = self.ppo.evaluate(batch)
+    log_prob = self.ppo.distribution(mean).log_prob(batch["actions"]).sum(-1)
+    (-(log_prob * batch["advantages"]).mean() + value.square().mean()).backward()
+
+  def first_obs(self, n: int) -> dict[str, torch.Tensor]:
+    """The first n envs' observations at step 0, [n, ...]."""
+    return {g: x[0].flatten(0, 1)[:n] for g, x in self.storage.obs.items()}
+
+  def act(self, n: int) -> None:
+    with torch.no_grad():
+      starts = torch.ones(n, dtype=torch.bool, device=self.device)
+      self.policy.act(self.first_obs(n), self.policy.initial_state(n, self.device), starts)
+
+  def warm_up(self) -> None:
+    """Adam's moments exist before the measured step, as in any iteration but the first, and one env's
+    single step has run the kernels once."""
+    starts = torch.ones(1, dtype=torch.bool, device=self.device)
+    mean, value, _ = self.policy.act(self.first_obs(1), self.policy.initial_state(1, self.device), starts)
+    (mean.sum() + value.sum()).backward()
+    self.ppo.optimizer.step()
+    self.ppo.optimizer.zero_grad(set_to_none=True)
+
+
+def resident(field: str) -> int:
+  """VmRSS or VmHWM of this process, bytes."""
+  with open("/proc/self/status") as f:
+    for line in f:
+      if line.startswith(field + ":"):
+        return int(line.split()[1]) * 1024
+  raise RuntimeError(f"/proc/self/status has no {field}: the CPU method needs Linux")
+
+
+def reset_peak() -> None:
+  with open("/proc/self/clear_refs", "w") as f:  # resets VmHWM to the current resident memory
+    f.write("5")
+
+
+def _settle(probe: LearnerProbe) -> None:
+  """Free the last step's gradients before a baseline: every step then allocates its own (a fixed cost)."""
+  probe.ppo.optimizer.zero_grad(set_to_none=True)
+  gc.collect()
+
+
+def _cpu_peak(probe: LearnerProbe, b: int) -> int:
+  _settle(probe)
+  before = resident("VmRSS")
+  reset_peak()
+  probe.step(b)
+  return resident("VmHWM") - before
+
+
+def _profiler_peak(probe: LearnerProbe, b: int) -> int:
+  """Largest sum of live tensor bytes during the step, from torch.profiler's allocation timeline."""
+  from torch.profiler import ProfilerActivity, profile
+  from torch.profiler._memory_profiler import Action
+
+  _settle(probe)
+  with profile(activities=[ProfilerActivity.CPU], profile_memory=True, record_shapes=True, with_stack=True) as prof:
+    probe.step(b)
+  live = peak = 0
+  for _, action, _, size in prof._memory_profile().timeline:
+    if action == Action.CREATE:
+      live += size
+      peak = max(peak, live)
+    elif action == Action.DESTROY:
+      live -= size
+  return peak
+
+
+def _cuda_peak(probe: LearnerProbe, b: int) -> tuple[int, int]:
+  """(mini-batch peak above what was allocated before it, absolute peak) in bytes."""
+  _settle(probe)
+  torch.cuda.synchronize(probe.device)
+  before = torch.cuda.memory_allocated(probe.device)
+  torch.cuda.reset_peak_memory_stats(probe.device)
+  probe.step(b)
+  torch.cuda.synchronize(probe.device)
+  peak = torch.cuda.max_memory_allocated(probe.device)
+  return peak - before, peak
+
+
+def _timed(fn, repeats: int, device: torch.device) -> float:
+  """Seconds per call of fn, synchronized on a GPU."""
+  if device.type == "cuda":
+    torch.cuda.synchronize(device)
+  start = time.perf_counter()
+  for _ in range(repeats):
+    fn()
+  if device.type == "cuda":
+    torch.cuda.synchronize(device)
+  return (time.perf_counter() - start) / repeats
+
+
+def run_learner(layout: str, spec: dict, model: dict, envs: int, device: str, horizon: int, seq_len: int,
+                minibatch_envs: int, method: str = "rss", timed: int = 0) -> dict:
+  """This process's measurement of one setting: `envs` envs' storage and a mini-batch of `minibatch_envs`;
+  `timed` > 0: also seconds per mini-batch step (with Adam's step) and per inference of all envs."""
+  probe = LearnerProbe(layout, spec_from_json(spec, envs), ModelCfg(**model), horizon, seq_len, device)
+  probe.warm_up()
+  b = minibatch_envs
+  out = {"envs": envs, "minibatch_envs": b, "device": device, "storage_bytes": probe.storage_bytes(),
+         "weights_bytes": probe.weights_bytes(),
+         "encoder_chunk": model.get("encoder_chunk", ModelCfg.encoder_chunk)}
+  if probe.device.type == "cuda":
+    out["minibatch_peak_bytes"], out["peak_bytes"] = _cuda_peak(probe, b)
+    out["method"] = "cuda max_memory_allocated"
+  else:
+    out["minibatch_peak_bytes"] = _profiler_peak(probe, b) if method == "profiler" else _cpu_peak(probe, b)
+    out["peak_bytes"] = out["storage_bytes"] + out["minibatch_peak_bytes"]
+    out["method"] = "torch.profiler live tensors, fresh process" if method == "profiler" else "peak RSS, fresh process"
+  out["peak_bytes_per_env"] = out["peak_bytes"] / envs
+  if timed:
+    def update_step():
+      probe.step(b)
+      probe.ppo.optimizer.step()
+
+    out["update_step_s"] = _timed(update_step, timed, probe.device)
+    out["act_s"] = _timed(lambda: probe.act(envs), timed, probe.device)
+  return out
+
+
+def run_sim(task: str, resolution: str | None, envs: int, steps: int, warmup: int, device: str) -> dict:
+  """This process's simulator: `envs` worlds of `task` stepped with zero actions; its memory and speed."""
+  from disagg.envs.factory import make_env_group
+  from disagg.tasks import GRASP_TASKS, task_cfg
+
+  cfg = None
+  if task in GRASP_TASKS:
+    cfg = task_cfg(task)
+    if resolution is not None:
+      cfg.camera.resolution = resolution
+  cuda = torch.device(device).type == "cuda"
+  if cuda:
+    torch.cuda.init()
+    free, total = torch.cuda.mem_get_info()
+    before = total - free
+  else:
+    gc.collect()
+    before = resident("VmRSS")
+    reset_peak()
+  group = make_env_group(task, envs, device, seed=0, task_cfg=cfg)
+  group.reset()
+  actions = torch.zeros(envs, group.spec.action_dim, device=device)
+  for _ in range(warmup):
+    group.step(actions)
+  seconds = _timed(lambda: group.step(actions), steps, torch.device(device))
+  if cuda:
+    free, total = torch.cuda.mem_get_info()
+    used = total - free - before
+  else:
+    used = resident("VmHWM") - before
+  return {"envs": envs, "bytes": used, "env_steps_per_s": envs / seconds, "spec": spec_to_json(group.spec),
+          "method": "cudaMemGetInfo growth" if cuda else "peak RSS, fresh process"}
+
+
+def in_child(args: dict, threads: int | None = None, timeout: float | None = None,
+             memory_cap: int | None = None) -> dict:
+  """`run_learner` or `run_sim` (args['kind']) in a fresh process; `memory_cap`: its address-space limit
+  in bytes (RLIMIT_AS), where an allocation beyond it fails in the child (reported as MemoryError)."""
+  env = os.environ | {"MALLOC_MMAP_THRESHOLD_": str(MMAP_THRESHOLD)}
+  if threads is not None:
+    env |= {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+  command = [sys.executable, "-m", "disagg.capacity.measure", "--child", json.dumps(args)]
+  if memory_cap is not None:
+    command += ["--memory-cap", str(memory_cap)]
+  done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=timeout)
+  last = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
+  if done.returncode != 0 or not last.startswith("{"):
+    raise RuntimeError(f"measuring {args} failed (exit {done.returncode}):\n{done.stderr[-4000:]}")
+  return json.loads(last)
+
+
+def model_key(model: ModelCfg, ppo: PPOCfg) -> str:
+  """The learner as a canonical string: what a saved plan must match to be replayed."""
+  return json.dumps({"model": asdict(model), "horizon": ppo.horizon, "seq_len": ppo.seq_len,
+                     "epochs": ppo.epochs}, sort_keys=True, default=str)
+
+
+def _child_main(argv: list[str]) -> None:
+  args = json.loads(argv[argv.index("--child") + 1])
+  if "--memory-cap" in argv:
+    import resource
+
+    cap = int(argv[argv.index("--memory-cap") + 1])
+    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+  kind = args.pop("kind")
+  try:
+    out = run_learner(**args) if kind == "learner" else run_sim(**args)
+  except (MemoryError, RuntimeError) as err:  # torch reports a failed allocation as RuntimeError on CPU
+    if not isinstance(err, MemoryError) and "alloc" not in str(err).lower() and "memory" not in str(err).lower():
+      raise
+    out = {"out_of_memory": True, "error": str(err).splitlines()[0][:200]}
+  print(json.dumps(out))
+
+
+if __name__ == "__main__":
+  _child_main(sys.argv)
