@@ -7,7 +7,7 @@ import sys
 
 import tyro
 
-from disagg.config import PlayCfg, TrainCfg
+from disagg.config import PlanCfg, PlayCfg, TrainCfg
 
 QUIET_ENV = "MJLAB_WARP_QUIET"
 """Set to 0 to see Warp report every kernel module it loads or compiles."""
@@ -50,7 +50,14 @@ def train(cfg: TrainCfg, argv: list[str]) -> int:
   return 0
 
 
-COMMANDS = {"train": (TrainCfg, train), "play": (PlayCfg, play)}
+def plan(cfg: PlanCfg, argv: list[str]) -> int:
+  from disagg.capacity.command import run_plan
+
+  print(run_plan(cfg))
+  return 0
+
+
+COMMANDS = {"train": (TrainCfg, train), "play": (PlayCfg, play), "plan": (PlanCfg, plan)}
 
 
 def main(argv: list[str] | None = None) -> int:

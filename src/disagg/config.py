@@ -113,3 +113,35 @@ class TrainCfg(TaskSelect):
     default = ModelCfg()
     given = {k: v for k, v in asdict(self.learner.model).items() if v != getattr(default, k)}
     return replace(self.learner, model=replace(default, **(TOY_MODEL | given)))
+
+
+@dataclass
+class PlanCfg:
+  """`disagg plan`: measure what one env costs on each side here, then print how many envs data parallelism
+  and every sims + learners split hold on a node, the limiting GPU and the expected env-steps/s."""
+
+  task: str | None = None
+  """Task to measure (default: Disagg-Grasp-KukaAllegro-Depth, or the --from file's)."""
+  resolution: str | None = None
+  """Camera image size of a grasp task: 80x60, 160x120 or 320x240 (default: the task's, or the --from file's)."""
+  gpus: int = 4
+  """GPUs per node."""
+  gpu_memory: float = 48.0
+  """Memory of each GPU, GB (1e9 bytes)."""
+  nodes: int = 1
+  """Identical nodes."""
+  device: Device = "cuda"
+  """Device to measure on; falls back to cpu, with a warning, when no GPU is visible."""
+  from_file: Annotated[Path | None, tyro.conf.arg(name="from")] = None
+  """Replay the figures of a `--save`d measurement (taken on another machine, say) instead of measuring."""
+  save: Path | None = None
+  """Write the measured figures here (JSON) for a later --from."""
+  learner: LearnerCfg = field(default_factory=LearnerCfg)
+  """The learner to plan for: its network, horizon and mini-batches (--learner.ppo.minibatch-samples K
+  makes the mini-batch peak a fixed cost; --learner.ppo.num-minibatches M a cost per env)."""
+  sim_envs: tuple[int, int] = (4, 16)
+  """The two world counts whose simulator memory gives the per-world slope."""
+  minibatch_envs: tuple[int, int] = (16, 32)
+  """The two mini-batch env counts whose learner peak gives the per-env slope."""
+  sim_steps: int = 5
+  """Timed simulator steps per world count (after 2 untimed)."""

@@ -29,10 +29,11 @@ from dataclasses import asdict
 
 import torch
 
+from disagg.capacity.plan import Figures
 from disagg.envs.spec import EnvSpec, ObsSpec, bits
 from disagg.rl.learner import default_groups
 from disagg.rl.models import ModelCfg, Policy
-from disagg.rl.ppo import PPO, PPOCfg
+from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES, PPO, PPOCfg
 from disagg.rl.storage import RolloutStorage
 
 LAYOUTS = ("ours", "peers")
@@ -201,7 +202,8 @@ def run_learner(layout: str, spec: dict, model: dict, envs: int, device: str, ho
                 minibatch_envs: int, method: str = "rss", timed: int = 0) -> dict:
   """This process's measurement of one setting: `envs` envs' storage and a mini-batch of `minibatch_envs`;
   `timed` > 0: also seconds per mini-batch step (with Adam's step) and per inference of all envs."""
-  probe = LearnerProbe(layout, spec_from_json(spec, envs), ModelCfg(**model), horizon, seq_len, device)
+  model_cfg = ModelCfg(**{k: tuple(v) if isinstance(v, list) else v for k, v in model.items()})
+  probe = LearnerProbe(layout, spec_from_json(spec, envs), model_cfg, horizon, seq_len, device)
   probe.warm_up()
   b = minibatch_envs
   out = {"envs": envs, "minibatch_envs": b, "device": device, "storage_bytes": probe.storage_bytes(),
@@ -261,8 +263,9 @@ def run_sim(task: str, resolution: str | None, envs: int, steps: int, warmup: in
 
 def in_child(args: dict, threads: int | None = None, timeout: float | None = None,
              memory_cap: int | None = None) -> dict:
-  """`run_learner` or `run_sim` (args['kind']) in a fresh process; `memory_cap`: its address-space limit
-  in bytes (RLIMIT_AS), where an allocation beyond it fails in the child (reported as MemoryError)."""
+  """`run_learner` or `run_sim` (args['kind']) in a fresh process; `memory_cap`: bytes of address space it
+  may map beyond what its imports did (RLIMIT_AS): an allocation past it fails there and comes back as
+  {'out_of_memory': True, 'error': ...}."""
   env = os.environ | {"MALLOC_MMAP_THRESHOLD_": str(MMAP_THRESHOLD)}
   if threads is not None:
     env |= {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
@@ -282,12 +285,67 @@ def model_key(model: ModelCfg, ppo: PPOCfg) -> str:
                      "epochs": ppo.epochs}, sort_keys=True, default=str)
 
 
+SLOPE_CHUNK = 2
+"""Frames per recompute chunk while measuring the lean encoder's per-env slope: at a few dozen envs the
+model's own chunk would hold every frame and hide the per-env part (the slope does not depend on it)."""
+SLOPE_ENVS_PER_MINIBATCH = DEFAULT_NUM_MINIBATCHES
+"""Storage of the measured learners holds this many mini-batches (its bytes per env are exact anyway)."""
+
+
+def measure_figures(task: str, resolution: str | None, model: ModelCfg, ppo: PPOCfg, device: str,
+                    sim_envs: tuple[int, int] = (4, 16), minibatch_envs: tuple[int, int] = (16, 32),
+                    sim_steps: int = 5, warmup: int = 2, timed: int = 2, log=None) -> Figures:
+  """Every figure the plan needs, each in a fresh process: two sims (a line through their memory), two
+  learners (the mini-batch slope), and the learner as configured (its fixed part and its speeds)."""
+  log = log or (lambda text: print(text, file=sys.stderr, flush=True))
+  small, large = minibatch_envs
+  if not 1 <= sim_envs[0] < sim_envs[1]:
+    raise ValueError(f"sim envs {sim_envs[0]} {sim_envs[1]}: need 1 <= small < large")
+  if not 1 <= small < large:
+    raise ValueError(f"mini-batch envs {small} {large}: need 1 <= small < large")
+  sims = []
+  for n in sim_envs:
+    log(f"[plan] sim: {n} worlds of {task} on {device}")
+    sims.append(in_child(dict(kind="sim", task=task, resolution=resolution, envs=n, steps=sim_steps, warmup=warmup,
+                              device=device)))
+  sim_per_env = (sims[1]["bytes"] - sims[0]["bytes"]) / (sim_envs[1] - sim_envs[0])
+  spec, fields = sims[0]["spec"], asdict(model)
+
+  def learner(b: int, chunk: int | None, repeats: int = 0) -> dict:
+    log(f"[plan] learner: a mini-batch of {b} envs" + (f", encoder chunk {chunk}" if chunk is not None else ""))
+    chosen = fields | ({"encoder_chunk": chunk} if chunk is not None else {})
+    args = dict(layout="ours", spec=spec, model=chosen, envs=b * SLOPE_ENVS_PER_MINIBATCH, device=device,
+                horizon=ppo.horizon, seq_len=ppo.seq_len, minibatch_envs=b, timed=repeats)
+    return run_learner(**args) if torch.device(device).type == "cuda" else in_child({"kind": "learner"} | args)
+
+  chunk = SLOPE_CHUNK if model.recompute_encoder else None
+  low, high = learner(small, chunk), learner(large, chunk)
+  slope = (high["minibatch_peak_bytes"] - low["minibatch_peak_bytes"]) / (large - small)
+  own = learner(small, None, timed)  # the learner as configured: its chunk is a fixed cost
+  return Figures(
+    task=task, resolution=resolution or "", model=model_key(model, ppo), device=_device_name(device),
+    method=f"learner: {own['method']}; sim: {sims[0]['method']}", horizon=ppo.horizon,
+    sim_fixed_bytes=sims[0]["bytes"] - sim_per_env * sim_envs[0], sim_bytes_per_env=sim_per_env,
+    learner_fixed_bytes=own["weights_bytes"], storage_bytes_per_env=own["storage_bytes"] / own["envs"],
+    minibatch_fixed_bytes=own["minibatch_peak_bytes"] - slope * small, minibatch_bytes_per_env=slope,
+    sim_steps_per_s=sims[1]["env_steps_per_s"], infer_steps_per_s=own["envs"] / own["act_s"],
+    update_steps_per_s=small * ppo.horizon / (ppo.epochs * own["update_step_s"]))
+
+
+def _device_name(device: str) -> str:
+  if torch.device(device).type == "cuda":
+    return torch.cuda.get_device_name(torch.device(device))
+  import platform
+
+  return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
 def _child_main(argv: list[str]) -> None:
   args = json.loads(argv[argv.index("--child") + 1])
   if "--memory-cap" in argv:
     import resource
 
-    cap = int(argv[argv.index("--memory-cap") + 1])
+    cap = resident("VmSize") + int(argv[argv.index("--memory-cap") + 1])  # above what the imports mapped
     resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
   kind = args.pop("kind")
   try:

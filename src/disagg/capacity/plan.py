@@ -5,7 +5,8 @@ learner_fixed + n learner_per_env, where the PPO mini-batch's peak (intercept + 
 mini-batch) is a fixed cost when the mini-batch is a fixed sample count (`minibatch_samples`) and a per-env
 one when it is a fraction of the envs (`num_minibatches`). Data parallel: every GPU pays both, for its own
 envs. A split of S sim GPUs and L learner GPUs (S + L <= G) holds min(S x what a sim GPU holds, L x what a
-learner GPU holds): sims' envs are learners' envs.
+learner GPU holds): sims' envs are learners' envs, rounded down so every sim gets as many and, with a fixed
+sample count, every learner whole mini-batches.
 
 Speed (a linear model: a device's env-steps/s does not depend on its env count): a data-parallel GPU runs
 its sim, inference and update one after the other; a split overlaps the sims' stepping with the learners'
@@ -154,8 +155,11 @@ def row(fig: Figures, node: Node, sims: int, learners: int, num_minibatches: int
       raise ValueError(f"figures' {name} {getattr(fig, name)}: must be > 0")
   lfixed, lper, fewest = learner_costs(fig, num_minibatches, minibatch_samples)
   m, nodes = node.memory_bytes, node.nodes
+  # A fixed sample count needs each learner's envs in whole mini-batches; any count splits into fractions.
+  step = fewest if minibatch_samples is not None else 1
   if sims == 0:
     per_gpu = _fits(m, fig.sim_fixed_bytes + lfixed, fig.sim_bytes_per_env + lper, fewest)
+    per_gpu -= per_gpu % step  # whole mini-batches
     rate = learners * _harmonic(fig.sim_steps_per_s, fig.infer_steps_per_s, fig.update_steps_per_s)
     limit = "every GPU (sim + learner)" if per_gpu else "every GPU: its fixed costs alone exceed it"
     return Row("DP", 0, learners, per_gpu * learners * nodes, limit, rate * nodes * bool(per_gpu),
@@ -163,6 +167,7 @@ def row(fig: Figures, node: Node, sims: int, learners: int, num_minibatches: int
   on_sims = sims * _fits(m, fig.sim_fixed_bytes, fig.sim_bytes_per_env)
   on_learners = learners * _fits(m, lfixed, lper, fewest)
   envs = min(on_sims, on_learners)
+  envs -= envs % math.lcm(sims, learners * step)  # the same envs on every sim, whole mini-batches per learner
   limit = ("sim GPUs" if on_sims < on_learners else "learner GPUs" if on_learners < on_sims
            else "sim and learner GPUs")
   rate = 0.0

@@ -1,0 +1,67 @@
+"""`disagg plan`: measure (or replay) the figures, then print the plan for the node."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from disagg.capacity.measure import measure_figures, model_key
+from disagg.capacity.plan import Figures, Node, plan, render
+from disagg.config import PlanCfg, TaskSelect
+from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES
+
+DEFAULT_TASK = TaskSelect.task
+"""What `disagg plan` measures without --task."""
+
+
+def load_figures(path: Path, cfg: PlanCfg) -> Figures:
+  """A saved measurement, refused unless it is of the task, resolution and learner asked for."""
+  if not path.is_file():
+    raise ValueError(f"--from {path}: no such file")
+  try:
+    fig = Figures.from_json(json.loads(path.read_text()))
+  except (json.JSONDecodeError, TypeError) as err:
+    raise ValueError(f"--from {path}: not a saved plan ({err})") from err
+  for name, asked in (("task", cfg.task), ("resolution", cfg.resolution)):
+    if asked is not None and asked != getattr(fig, name):
+      raise ValueError(f"--from {path}: figures of --{name} {getattr(fig, name)}, not {asked}")
+  want = json.loads(model_key(cfg.learner.model, cfg.learner.ppo))
+  have = json.loads(fig.model)
+  if want != have:
+    differ = sorted({k for k in want.get("model", {}) if want["model"].get(k) != have.get("model", {}).get(k)}
+                    | {k for k in want if k != "model" and want[k] != have.get(k)})
+    raise ValueError(f"--from {path}: figures of another learner (differs in {', '.join(differ)}); measure "
+                     f"this one or give the same --learner flags")
+  return fig
+
+
+def measure_here(cfg: PlanCfg) -> Figures:
+  from disagg.eval.play import resolve_device
+
+  task = cfg.task or DEFAULT_TASK
+  task_cfg = TaskSelect(task=task, resolution=cfg.resolution).resolved_task_cfg()  # checks both
+  resolution = task_cfg.camera.resolution if task_cfg is not None else None
+  return measure_figures(task, resolution, cfg.learner.model, cfg.learner.ppo, resolve_device(cfg.device),
+                         tuple(cfg.sim_envs), tuple(cfg.minibatch_envs), cfg.sim_steps)
+
+
+def run_plan(cfg: PlanCfg) -> str:
+  """The plan's table (and, with --save, the figures written)."""
+  node = Node(cfg.gpus, cfg.gpu_memory * 1e9, cfg.nodes)
+  ppo = cfg.learner.ppo
+  if ppo.num_minibatches is not None and ppo.minibatch_samples is not None:
+    raise ValueError(f"--learner.ppo.num-minibatches {ppo.num_minibatches} with --learner.ppo.minibatch-samples "
+                     f"{ppo.minibatch_samples}: give one of them")
+  fig = load_figures(cfg.from_file, cfg) if cfg.from_file is not None else measure_here(cfg)
+  if cfg.save is not None:
+    cfg.save.parent.mkdir(parents=True, exist_ok=True)
+    cfg.save.write_text(json.dumps(fig.to_json(), indent=1) + "\n")
+  if ppo.minibatch_samples is not None:
+    mode = (f"mini-batches of {ppo.minibatch_samples} samples ({ppo.minibatch_samples // max(ppo.horizon, 1)} envs: "
+            f"the mini-batch peak is a fixed cost)")
+    rows = plan(fig, node, minibatch_samples=ppo.minibatch_samples)
+  else:
+    count = ppo.num_minibatches or DEFAULT_NUM_MINIBATCHES
+    mode = f"{count} mini-batches per epoch (each 1/{count} of the envs: the mini-batch peak grows with them)"
+    rows = plan(fig, node, num_minibatches=count)
+  return render(rows, fig, node, mode)

@@ -1,0 +1,63 @@
+"""`disagg plan --from` replays saved figures into the plan, and refuses figures of another task or learner."""
+
+import json
+import re
+
+import pytest
+
+from disagg.capacity import Figures, Node, plan, render
+from disagg.capacity.measure import model_key
+from disagg.cli import main
+from disagg.rl import ModelCfg, PPOCfg
+
+MB, GB = 1e6, 1e9
+
+
+@pytest.fixture
+def saved(tmp_path):
+  fig = Figures(task="Disagg-Grasp-KukaAllegro-Depth", resolution="160x120", model=model_key(ModelCfg(), PPOCfg()),
+                device="synthetic", method="made up", horizon=16, sim_fixed_bytes=1 * GB, sim_bytes_per_env=10 * MB,
+                learner_fixed_bytes=1 * GB, storage_bytes_per_env=1 * MB, minibatch_fixed_bytes=1 * GB,
+                minibatch_bytes_per_env=100 * MB, sim_steps_per_s=1000.0, infer_steps_per_s=4000.0,
+                update_steps_per_s=2000.0)
+  path = tmp_path / "figures.json"
+  path.write_text(json.dumps(fig.to_json()))
+  return fig, path
+
+
+def test_from_replays_the_figures_and_save_writes_them_back(saved, tmp_path, capsys):
+  fig, path = saved
+  again = tmp_path / "again.json"
+  assert main(["plan", "--from", str(path), "--gpus", "4", "--gpu-memory", "48", "--save", str(again),
+               "--learner.ppo.minibatch-samples", "2560"]) == 0
+  out = capsys.readouterr().out
+  assert Figures.from_json(json.loads(again.read_text())) == fig
+  expected = render(plan(fig, Node(4, 48 * GB), minibatch_samples=2560), fig, Node(4, 48 * GB), "")
+  table = expected[expected.index("| topology"):]
+  assert table in out
+  assert "| 3+1 | 3 | 1 |" in out and "mini-batches of 2560 samples" in out
+
+
+@pytest.mark.parametrize("flags, match", [
+  (["--task", "Disagg-Grasp-KukaAllegro-State"], "figures of --task Disagg-Grasp-KukaAllegro-Depth, not"),
+  (["--resolution", "320x240"], "figures of --resolution 160x120, not 320x240"),
+  (["--learner.model.actor-rnn-hidden", "0"], "another learner \\(differs in actor_rnn_hidden\\)"),
+  (["--learner.ppo.horizon", "32", "--learner.ppo.seq-len", "32"], "differs in horizon, seq_len"),
+  (["--gpus", "0"], "--gpus 0: must be >= 1"),
+  (["--gpu-memory", "-1"], "--gpu-memory -1 GB: must be > 0"),
+  (["--learner.ppo.num-minibatches", "2", "--learner.ppo.minibatch-samples", "32"], "give one of them"),
+])
+def test_figures_of_another_task_or_learner_and_bad_nodes_are_refused(saved, flags, match, capsys):
+  _, path = saved
+  assert main(["plan", "--from", str(path), *flags]) == 2
+  err = capsys.readouterr().err
+  assert re.search(match, err), err
+
+
+def test_a_missing_or_foreign_file_is_refused(tmp_path, capsys):
+  assert main(["plan", "--from", str(tmp_path / "none.json")]) == 2
+  assert "no such file" in capsys.readouterr().err
+  other = tmp_path / "other.json"
+  other.write_text(json.dumps({"version": 99}))
+  assert main(["plan", "--from", str(other)]) == 2
+  assert "figures of version 99" in capsys.readouterr().err
