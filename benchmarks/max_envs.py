@@ -6,7 +6,12 @@ built, reset and stepped). The count doubles while it fits, then is bisected to 
 try runs under `--memory-cap-gb` of address space beyond what its imports mapped (RLIMIT_AS); an
 allocation past it fails in the child, which reports it and exits cleanly; on a GPU the card's memory is
 the cap (the CUDA out-of-memory error is caught the same way). The prediction is the plan's: the largest n
-with fixed + n x per-env <= cap, from figures measured by `disagg plan --save` (give them with --from).
+with fixed + n x per-env <= cap, from figures measured by `disagg plan --save` (give them with --from); each
+try also prints what those figures say its peak is, beside the peak it measured.
+
+RLIMIT_AS bounds address space, which on CPU exceeds resident memory (mapped, untouched pages: allocator
+and library reservations), so the CPU search stops below a prediction made from resident peaks; each try
+prints its peak address space to show by how much. On a GPU both sides count allocated device memory.
 
   python benchmarks/max_envs.py --role learner --resolution 160x120 --memory-cap-gb 2 --from figures.json
 """
@@ -53,6 +58,7 @@ def main() -> None:
   if args.memory_cap_gb <= 0:
     parser.error(f"--memory-cap-gb {args.memory_cap_gb}: must be > 0")
   ppo = PPOCfg(num_minibatches=args.num_minibatches, minibatch_samples=args.minibatch_samples)
+  fig = Figures.from_json(json.loads(args.figures.read_text())) if args.figures is not None else None
   cap = int(args.memory_cap_gb * GB) if not args.device.startswith("cuda") else None
   spec = in_child(dict(kind="sim", task=args.task, resolution=args.resolution, envs=1, steps=1, warmup=0,
                        device=args.device))["spec"]
@@ -78,9 +84,17 @@ def main() -> None:
     if out.get("out_of_memory"):
       print(f"  {n:>8} envs: out of memory ({out['error']}) [{took:.0f} s]", flush=True)
       return False
-    what = (f"peak {out['bytes'] / 2 ** 20:.0f} MiB" if args.role == "sim" else
-            f"storage + mini-batch peak {out['peak_bytes'] / 2 ** 20:.0f} MiB")
-    print(f"  {n:>8} envs: fits, {what} [{took:.0f} s]", flush=True)
+    if args.role == "sim":
+      what = f"peak {out['bytes'] / 2 ** 20:.0f} MiB"
+      model = fig.sim_fixed_bytes + n * fig.sim_bytes_per_env if fig else None
+    else:
+      what = f"storage + mini-batch peak {out['peak_bytes'] / 2 ** 20:.0f} MiB"
+      model = (n * fig.storage_bytes_per_env + fig.minibatch_fixed_bytes + fig.minibatch_bytes_per_env *
+               out["minibatch_envs"]) if fig else None
+    if model is not None:
+      what += f" (the plan's figures: {model / 2 ** 20:.0f})"
+    print(f"  {n:>8} envs: fits, {what}; address space at its peak {out['address_space_peak_bytes'] / 2 ** 20:.0f} "
+          f"MiB [{took:.0f} s]", flush=True)
     return True
 
   where = f"under a {args.memory_cap_gb:g} GB cap (RLIMIT_AS)" if cap else f"on {args.device}"
@@ -90,8 +104,7 @@ def main() -> None:
   low, high, tries = largest_that_fits(fits, max(1, args.start // unit), args.precision)
   low, high = low * unit, high * unit if high is not None else None
   print(f"found: {low} envs fit, {high} do not ({len(tries)} tries)")
-  if args.figures is not None and cap:
-    fig = Figures.from_json(json.loads(args.figures.read_text()))
+  if fig is not None and cap:
     want = predicted(fig, args.role, cap, None if args.minibatch_samples else ppo.minibatches(max(low, 4)),
                      args.minibatch_samples)
     print(f"plan's prediction from {args.figures} ({fig.device}): {want} envs; search / prediction "

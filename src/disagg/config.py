@@ -141,7 +141,7 @@ class PlanCfg:
   makes the mini-batch peak a fixed cost; --learner.ppo.num-minibatches M a cost per env)."""
   sim_envs: tuple[int, int] = (4, 16)
   """The two world counts whose simulator memory gives the per-world slope."""
-  minibatch_envs: tuple[int, int] = (16, 32)
-  """The two mini-batch env counts whose learner peak gives the per-env slope."""
+  minibatch_envs: tuple[int, int] = (32, 64)
+  """The two mini-batch env counts whose learner peak gives the per-env slope (best each >= 2 encoder chunks)."""
   sim_steps: int = 5
   """Timed simulator steps per world count (after 2 untimed)."""

@@ -285,18 +285,17 @@ def model_key(model: ModelCfg, ppo: PPOCfg) -> str:
                      "epochs": ppo.epochs}, sort_keys=True, default=str)
 
 
-SLOPE_CHUNK = 2
-"""Frames per recompute chunk while measuring the lean encoder's per-env slope: at a few dozen envs the
-model's own chunk would hold every frame and hide the per-env part (the slope does not depend on it)."""
 SLOPE_ENVS_PER_MINIBATCH = DEFAULT_NUM_MINIBATCHES
 """Storage of the measured learners holds this many mini-batches (its bytes per env are exact anyway)."""
 
 
 def measure_figures(task: str, resolution: str | None, model: ModelCfg, ppo: PPOCfg, device: str,
-                    sim_envs: tuple[int, int] = (4, 16), minibatch_envs: tuple[int, int] = (16, 32),
+                    sim_envs: tuple[int, int] = (4, 16), minibatch_envs: tuple[int, int] = (32, 64),
                     sim_steps: int = 5, warmup: int = 2, timed: int = 2, log=None) -> Figures:
-  """Every figure the plan needs, each in a fresh process: two sims (a line through their memory), two
-  learners (the mini-batch slope), and the learner as configured (its fixed part and its speeds)."""
+  """Every figure the plan needs, each in a fresh process: two sims (a line through their memory) and two
+  learners as configured (the mini-batch's slope and intercept; the smaller also times inference and the
+  update). With the lean encoder, the mini-batches should hold two or more chunks of frames each, so the
+  slope sees what each frame adds beyond the one live chunk (a fixed cost)."""
   log = log or (lambda text: print(text, file=sys.stderr, flush=True))
   small, large = minibatch_envs
   if not 1 <= sim_envs[0] < sim_envs[1]:
@@ -311,17 +310,14 @@ def measure_figures(task: str, resolution: str | None, model: ModelCfg, ppo: PPO
   sim_per_env = (sims[1]["bytes"] - sims[0]["bytes"]) / (sim_envs[1] - sim_envs[0])
   spec, fields = sims[0]["spec"], asdict(model)
 
-  def learner(b: int, chunk: int | None, repeats: int = 0) -> dict:
-    log(f"[plan] learner: a mini-batch of {b} envs" + (f", encoder chunk {chunk}" if chunk is not None else ""))
-    chosen = fields | ({"encoder_chunk": chunk} if chunk is not None else {})
-    args = dict(layout="ours", spec=spec, model=chosen, envs=b * SLOPE_ENVS_PER_MINIBATCH, device=device,
+  def learner(b: int, repeats: int = 0) -> dict:
+    log(f"[plan] learner: a mini-batch of {b} envs ({b * ppo.horizon} frames)")
+    args = dict(layout="ours", spec=spec, model=fields, envs=b * SLOPE_ENVS_PER_MINIBATCH, device=device,
                 horizon=ppo.horizon, seq_len=ppo.seq_len, minibatch_envs=b, timed=repeats)
     return run_learner(**args) if torch.device(device).type == "cuda" else in_child({"kind": "learner"} | args)
 
-  chunk = SLOPE_CHUNK if model.recompute_encoder else None
-  low, high = learner(small, chunk), learner(large, chunk)
-  slope = (high["minibatch_peak_bytes"] - low["minibatch_peak_bytes"]) / (large - small)
-  own = learner(small, None, timed)  # the learner as configured: its chunk is a fixed cost
+  own, high = learner(small, timed), learner(large)
+  slope = (high["minibatch_peak_bytes"] - own["minibatch_peak_bytes"]) / (large - small)
   return Figures(
     task=task, resolution=resolution or "", model=model_key(model, ppo), device=_device_name(device),
     method=f"learner: {own['method']}; sim: {sims[0]['method']}", horizon=ppo.horizon,
@@ -342,10 +338,11 @@ def _device_name(device: str) -> str:
 
 def _child_main(argv: list[str]) -> None:
   args = json.loads(argv[argv.index("--child") + 1])
+  mapped = resident("VmSize")  # what the imports mapped
   if "--memory-cap" in argv:
     import resource
 
-    cap = resident("VmSize") + int(argv[argv.index("--memory-cap") + 1])  # above what the imports mapped
+    cap = mapped + int(argv[argv.index("--memory-cap") + 1])
     resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
   kind = args.pop("kind")
   try:
@@ -354,6 +351,8 @@ def _child_main(argv: list[str]) -> None:
     if not isinstance(err, MemoryError) and "alloc" not in str(err).lower() and "memory" not in str(err).lower():
       raise
     out = {"out_of_memory": True, "error": str(err).splitlines()[0][:200]}
+  # What RLIMIT_AS counts: address space mapped at the peak, resident or not.
+  out["address_space_peak_bytes"] = resident("VmPeak") - mapped
   print(json.dumps(out))
 
 
