@@ -14,22 +14,27 @@ DEFAULT_TASK = TaskSelect.task
 """What `disagg plan` measures without --task."""
 
 
+def _groups(cfg: PlanCfg) -> tuple:
+  return cfg.learner.actor_groups, cfg.learner.critic_groups
+
+
 def load_figures(path: Path, cfg: PlanCfg) -> Figures:
   """A saved measurement, refused unless it is of the task, resolution and learner asked for."""
   if not path.is_file():
     raise ValueError(f"--from {path}: no such file")
   try:
     fig = Figures.from_json(json.loads(path.read_text()))
-  except (json.JSONDecodeError, TypeError) as err:
-    raise ValueError(f"--from {path}: not a saved plan ({err})") from err
+  except (json.JSONDecodeError, TypeError, ValueError) as err:
+    raise ValueError(f"--from {path}: not figures this disagg plans from ({err})") from err
   for name, asked in (("task", cfg.task), ("resolution", cfg.resolution)):
     if asked is not None and asked != getattr(fig, name):
       raise ValueError(f"--from {path}: figures of --{name} {getattr(fig, name)}, not {asked}")
-  want = json.loads(model_key(cfg.learner.model, cfg.learner.ppo))
+  want = json.loads(model_key(cfg.learner.model, cfg.learner.ppo, _groups(cfg)))
   have = json.loads(fig.model)
   if want != have:
-    differ = sorted({k for k in want.get("model", {}) if want["model"].get(k) != have.get("model", {}).get(k)}
-                    | {k for k in want if k != "model" and want[k] != have.get(k)})
+    models = want.get("model", {}), have.get("model", {})
+    differ = sorted({k for k in {*models[0], *models[1]} if models[0].get(k) != models[1].get(k)}
+                    | {k for k in {*want, *have} if k != "model" and want.get(k) != have.get(k)})
     raise ValueError(f"--from {path}: figures of another learner (differs in {', '.join(differ)}); measure "
                      f"this one or give the same --learner flags")
   return fig
@@ -42,7 +47,7 @@ def measure_here(cfg: PlanCfg) -> Figures:
   task_cfg = TaskSelect(task=task, resolution=cfg.resolution).resolved_task_cfg()  # checks both
   resolution = task_cfg.camera.resolution if task_cfg is not None else None
   return measure_figures(task, resolution, cfg.learner.model, cfg.learner.ppo, resolve_device(cfg.device),
-                         tuple(cfg.sim_envs), tuple(cfg.minibatch_envs), cfg.sim_steps)
+                         tuple(cfg.sim_envs), tuple(cfg.minibatch_envs), cfg.sim_steps, groups=_groups(cfg))
 
 
 def run_plan(cfg: PlanCfg) -> str:

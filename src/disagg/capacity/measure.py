@@ -67,12 +67,15 @@ class LearnerProbe:
   envs' sequences the way that layout builds it. Peers (rsl_rl's recurrent layout): float32 observations,
   (h, c) at every step, a padded float32 copy of every observation, mini-batches as slices of it."""
 
-  def __init__(self, layout: str, spec: EnvSpec, model: ModelCfg, horizon: int, seq_len: int, device) -> None:
+  def __init__(self, layout: str, spec: EnvSpec, model: ModelCfg, horizon: int, seq_len: int, device,
+               groups: tuple[tuple[str, ...] | None, tuple[str, ...] | None] = (None, None)) -> None:
+    """`groups`: the actor's and the critic's observation groups (None: the learner's defaults)."""
     if layout not in LAYOUTS:
       raise ValueError(f"layout {layout}: must be one of {', '.join(LAYOUTS)}")
     torch.manual_seed(0)
     images = tuple(o.name for o in spec.obs if o.is_image)
     actor, critic = default_groups(spec.names, images)
+    actor, critic = tuple(groups[0] or actor), tuple(groups[1] or critic)
     self.policy = Policy(spec, model, actor, critic).to(device)
     self.ppo = PPO(self.policy, PPOCfg(horizon=horizon, seq_len=seq_len), device)
     cores = {"actor": self.policy.actor_core, "critic": self.policy.critic_core}
@@ -199,11 +202,11 @@ def _timed(fn, repeats: int, device: torch.device) -> float:
 
 
 def run_learner(layout: str, spec: dict, model: dict, envs: int, device: str, horizon: int, seq_len: int,
-                minibatch_envs: int, method: str = "rss", timed: int = 0) -> dict:
+                minibatch_envs: int, method: str = "rss", timed: int = 0, groups=(None, None)) -> dict:
   """This process's measurement of one setting: `envs` envs' storage and a mini-batch of `minibatch_envs`;
   `timed` > 0: also seconds per mini-batch step (with Adam's step) and per inference of all envs."""
   model_cfg = ModelCfg(**{k: tuple(v) if isinstance(v, list) else v for k, v in model.items()})
-  probe = LearnerProbe(layout, spec_from_json(spec, envs), model_cfg, horizon, seq_len, device)
+  probe = LearnerProbe(layout, spec_from_json(spec, envs), model_cfg, horizon, seq_len, device, groups)
   probe.warm_up()
   b = minibatch_envs
   out = {"envs": envs, "minibatch_envs": b, "device": device, "storage_bytes": probe.storage_bytes(),
@@ -279,19 +282,22 @@ def in_child(args: dict, threads: int | None = None, timeout: float | None = Non
   return json.loads(last)
 
 
-def model_key(model: ModelCfg, ppo: PPOCfg) -> str:
+def model_key(model: ModelCfg, ppo: PPOCfg, groups=(None, None)) -> str:
   """The learner as a canonical string: what a saved plan must match to be replayed."""
-  return json.dumps({"model": asdict(model), "horizon": ppo.horizon, "seq_len": ppo.seq_len,
-                     "epochs": ppo.epochs}, sort_keys=True, default=str)
+  key = {"model": asdict(model), "horizon": ppo.horizon, "seq_len": ppo.seq_len, "epochs": ppo.epochs}
+  if groups != (None, None):
+    key["groups"] = [list(g) if g is not None else None for g in groups]
+  return json.dumps(key, sort_keys=True, default=str)
 
 
-SLOPE_ENVS_PER_MINIBATCH = DEFAULT_NUM_MINIBATCHES
-"""Storage of the measured learners holds this many mini-batches (its bytes per env are exact anyway)."""
+MEASURED_MINIBATCHES = DEFAULT_NUM_MINIBATCHES
+"""The measured learners' storage holds this many of their mini-batches (its bytes per env are exact at
+any count; inference is timed over all of them)."""
 
 
 def measure_figures(task: str, resolution: str | None, model: ModelCfg, ppo: PPOCfg, device: str,
                     sim_envs: tuple[int, int] = (4, 16), minibatch_envs: tuple[int, int] = (32, 64),
-                    sim_steps: int = 5, warmup: int = 2, timed: int = 2, log=None) -> Figures:
+                    sim_steps: int = 5, warmup: int = 2, timed: int = 2, log=None, groups=(None, None)) -> Figures:
   """Every figure the plan needs, each in a fresh process: two sims (a line through their memory) and two
   learners as configured (the mini-batch's slope and intercept; the smaller also times inference and the
   update). With the lean encoder, the mini-batches should hold two or more chunks of frames each, so the
@@ -312,14 +318,19 @@ def measure_figures(task: str, resolution: str | None, model: ModelCfg, ppo: PPO
 
   def learner(b: int, repeats: int = 0) -> dict:
     log(f"[plan] learner: a mini-batch of {b} envs ({b * ppo.horizon} frames)")
-    args = dict(layout="ours", spec=spec, model=fields, envs=b * SLOPE_ENVS_PER_MINIBATCH, device=device,
-                horizon=ppo.horizon, seq_len=ppo.seq_len, minibatch_envs=b, timed=repeats)
-    return run_learner(**args) if torch.device(device).type == "cuda" else in_child({"kind": "learner"} | args)
+    args = dict(layout="ours", spec=spec, model=fields, envs=b * MEASURED_MINIBATCHES, device=device,
+                horizon=ppo.horizon, seq_len=ppo.seq_len, minibatch_envs=b, timed=repeats, groups=groups)
+    if torch.device(device).type != "cuda":
+      return in_child({"kind": "learner"} | args)
+    out = run_learner(**args)
+    gc.collect()
+    torch.cuda.empty_cache()
+    return out
 
   own, high = learner(small, timed), learner(large)
   slope = (high["minibatch_peak_bytes"] - own["minibatch_peak_bytes"]) / (large - small)
   return Figures(
-    task=task, resolution=resolution or "", model=model_key(model, ppo), device=_device_name(device),
+    task=task, resolution=resolution or "", model=model_key(model, ppo, groups), device=_device_name(device),
     method=f"learner: {own['method']}; sim: {sims[0]['method']}", horizon=ppo.horizon,
     sim_fixed_bytes=sims[0]["bytes"] - sim_per_env * sim_envs[0], sim_bytes_per_env=sim_per_env,
     learner_fixed_bytes=own["weights_bytes"], storage_bytes_per_env=own["storage_bytes"] / own["envs"],
