@@ -84,7 +84,7 @@ def test_flags_form_the_topologies_the_runtime_has():
   (lambda: row(figures(), NODE, 3, 2, num_minibatches=4), "3 sims \\+ 2 learners: cannot be formed on a node of 4"),
   (lambda: row(figures(), NODE, 0, 5, num_minibatches=4), "cannot be formed"),
   (lambda: plan(figures(), NODE, num_minibatches=4, minibatch_samples=16), "give exactly one"),
-  (lambda: plan(figures(), NODE, minibatch_samples=20), "--minibatch-samples 20: must be a positive multiple"),
+  (lambda: plan(figures(), NODE, minibatch_samples=20), "minibatch-samples 20: must be a positive multiple"),
   (lambda: plan(figures(sim_bytes_per_env=0), NODE, num_minibatches=4), "sim_bytes_per_env 0"),
 ])
 def test_bad_input_is_refused_with_the_value_named(make, match):

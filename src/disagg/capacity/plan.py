@@ -121,12 +121,12 @@ def learner_costs(fig: Figures, num_minibatches: int | None, minibatch_samples: 
   fixed = fig.learner_fixed_bytes + fig.minibatch_fixed_bytes
   if minibatch_samples is not None:
     if minibatch_samples < 1 or minibatch_samples % fig.horizon:
-      raise ValueError(f"--minibatch-samples {minibatch_samples}: must be a positive multiple of the horizon "
-                       f"{fig.horizon}")
+      raise ValueError(f"--learner.ppo.minibatch-samples {minibatch_samples}: must be a positive multiple of the "
+                       f"horizon {fig.horizon}")
     envs = minibatch_samples // fig.horizon
     return fixed + fig.minibatch_bytes_per_env * envs, fig.storage_bytes_per_env, envs
   if num_minibatches < 1:
-    raise ValueError(f"--num-minibatches {num_minibatches}: must be >= 1")
+    raise ValueError(f"--learner.ppo.num-minibatches {num_minibatches}: must be >= 1")
   return fixed, fig.storage_bytes_per_env + fig.minibatch_bytes_per_env / num_minibatches, num_minibatches
 
 
