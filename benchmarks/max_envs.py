@@ -78,7 +78,8 @@ def main() -> None:
     try:
       out = in_child(job, timeout=args.timeout, memory_cap=cap)
     except RuntimeError as err:  # the child died another way (e.g. killed): it did not fit either
-      print(f"  {n:>8} envs: the try failed without an out-of-memory report: {str(err).splitlines()[0]}", flush=True)
+      last = str(err).strip().splitlines()[-1]  # the child's exception
+      print(f"  {n:>8} envs: the try failed without an out-of-memory report: {last[:300]}", flush=True)
       return False
     took = time.perf_counter() - start
     if out.get("out_of_memory"):

@@ -349,6 +349,13 @@ def _device_name(device: str) -> str:
 
 def _child_main(argv: list[str]) -> None:
   args = json.loads(argv[argv.index("--child") + 1])
+  if args["kind"] == "sim" and "--memory-cap" in argv:  # loaded before the cap, which is for what it builds
+    import warp
+
+    import disagg.envs.factory  # noqa: F401
+    import disagg.tasks  # noqa: F401
+
+    warp.init()  # loads Warp's native library
   mapped = resident("VmSize")  # what the imports mapped
   if "--memory-cap" in argv:
     import resource
