@@ -33,7 +33,9 @@ def run(num_envs: int, ranges: str, seconds: float | None, seed: int) -> dict:
   oracle_cfg = OracleCfg()
   hold_s = cfg.rewards.hold_s
   script_s = oracle_cfg.approach_s + oracle_cfg.descend_s + oracle_cfg.close_s + oracle_cfg.lift_s
-  seconds = seconds if seconds is not None else script_s + hold_s + 1.0
+  seconds = seconds if seconds is not None else cfg.episode_length_s
+  if seconds < script_s + hold_s:
+    raise SystemExit(f"--seconds {seconds}: the script ({script_s:g} s) and the hold ({hold_s:g} s) need more")
   names = [obj.name for obj in load_objects(cfg.objects)]
   env = make_env(name, num_envs, cfg=cfg, seed=seed)
   env.reset()
@@ -66,7 +68,7 @@ def main() -> None:
   parser.add_argument("--num-envs", type=int, default=140, help="worlds, one per object (140: the whole set)")
   parser.add_argument("--ranges", nargs="+", choices=("initial", "terminal"), default=["initial", "terminal"])
   parser.add_argument("--seconds", type=float, default=None,
-                      help="episode seconds to run (default: the script's duration + hold_s + 1 s)")
+                      help="seconds to run (default: the task's episode length, the time a policy has)")
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
   if args.num_envs < 1:

@@ -6,7 +6,8 @@ table, close the synergies (fingers and thumb squeeze the object from opposite s
 direction), carry the object to the goal and hold it there. It reads the object's pose and its collision mesh from the simulator (the shape's vertices in
 the world give its bottom, top, centre and long horizontal axis) and turns each desired palm pose into
 the action that commands it, inverting the action's boxes. Each world's script runs on its own episode
-clock, so a world that resets (time-out, object out, held success) starts over.
+clock, so a world that resets (time-out, object out, held success) starts over; a world whose object is
+not up once the lift is under way (missed, slipped or dropped) opens the hand and tries again.
 """
 
 from __future__ import annotations
@@ -24,13 +25,13 @@ from disagg.tasks.grasp.actions import SYNERGY_NAMES, PalmSynergyAction
 class OracleCfg:
   """Timing and geometry of the scripted grasp."""
 
-  approach_s: float = 1.2
+  approach_s: float = 1.0
   """Time to move the open hand above the object [s]."""
-  descend_s: float = 1.0
+  descend_s: float = 0.8
   """Time to lower the open hand onto the object [s]."""
-  close_s: float = 1.0
+  close_s: float = 0.8
   """Time to close the fingers before lifting [s]."""
-  lift_s: float = 2.0
+  lift_s: float = 1.5
   """Time to carry the object to the goal; then the hand holds still [s]."""
   approach_height: float = 0.12
   """Height of the palm above its grasp height while approaching [m]."""
@@ -45,6 +46,11 @@ class OracleCfg:
   finger_offset: float = 0.03
   """How far from the knuckles toward the fingertips the object's centre sits at the grasp: midway
   between the claw's fingertips and thumb tip [m]."""
+  lift_check_s: float = 0.6
+  """This long after the lift starts (and from then on), an object that is not above the table starts a
+  new attempt: the hand opens and the script begins again from the approach [s]."""
+  lift_check_height: float = 0.03
+  """How far the object's bottom must be above its height at the grasp to count as lifted [m]."""
   round_below: float = 0.2
   """Objects whose horizontal spread is rounder than this ((l1 - l2) / (l1 + l2) of its covariance) are
   grasped at zero yaw: their long axis is noise."""
@@ -54,7 +60,7 @@ class OracleCfg:
   """Synergy actions of the closed claw: fingertips past the thumb tip, which stays low."""
 
   def __post_init__(self) -> None:
-    for name in ("approach_s", "descend_s", "close_s", "lift_s"):
+    for name in ("approach_s", "descend_s", "close_s", "lift_s", "lift_check_s", "lift_check_height"):
       if getattr(self, name) <= 0:
         raise ValueError(f"OracleCfg.{name} {getattr(self, name)}: must be > 0")
     for name in ("open_hand", "closed_hand"):
@@ -90,6 +96,8 @@ class GraspOracle:
     self._lifting = torch.zeros(n, dtype=torch.bool, device=dev)  # [N] the lift's start is frozen
     self._yaw = torch.zeros(n, device=dev)  # [N] float32 hand yaw, chosen while approaching
     self._closing = torch.zeros(n, dtype=torch.bool, device=dev)  # [N] the grasp pose is frozen
+    self._grasp_bottom = torch.zeros(n, device=dev)  # [N] float32 object bottom at the grasp
+    self._attempt_start = torch.zeros(n, device=dev)  # [N] float32 episode time the current attempt began
 
   def _object_vertices(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Each world's object mesh vertices in their geoms' frames [N, V, 3], the geom of each [N, V],
@@ -164,13 +172,20 @@ class GraspOracle:
   @torch.no_grad()
   def __call__(self) -> torch.Tensor:
     env, c = self.env, self.cfg
-    t = env.episode_length_buf.float() * env.step_dt  # [N] each world's episode clock
+    episode_t = env.episode_length_buf.float() * env.step_dt  # [N] each world's episode clock
+    # A new episode starts a new attempt; so does an object that is not up once the lift is under way.
+    self._attempt_start = torch.where(episode_t < self._attempt_start, 0.0, self._attempt_start)
     centre, bottom, top, yaw = self._object_shape()
+    t = episode_t - self._attempt_start  # [N] the attempt's clock
+    missed = (t >= self._t_lift + c.lift_check_s) & (bottom < self._grasp_bottom + c.lift_check_height)
+    self._attempt_start = torch.where(missed, episode_t, self._attempt_start)
+    t = torch.where(missed, 0.0, t)
     self._yaw = torch.where(t < self._t_descend, yaw, self._yaw)  # turn while approaching, then keep still
     grasp = self._palm_over(centre, bottom, top, self._yaw)
     # The grasp pose freezes when the claw starts closing, the lift's start when the lift starts.
     frozen = self._latch(self._closing, t >= self._t_close)
     self._grasp_pos[frozen], self._grasp_top[frozen] = grasp[frozen], top[frozen]
+    self._grasp_bottom[frozen] = bottom[frozen]
     palm = mdp.hand_points(env)[:, 0]  # [N, 3] float32 env frame
     lifting = self._latch(self._lifting, t >= self._t_lift)
     self._lift_palm[lifting], self._lift_obj[lifting] = palm[lifting], centre[lifting]

@@ -1,0 +1,56 @@
+"""The scripted grasp (tasks/grasp/oracle.py) through the palm actions, domain randomization on: it lifts
+an object it can hold, and a world whose object is not up at the lift check starts a new attempt."""
+
+import pytest
+import torch
+
+from disagg.tasks import make_env, task_cfg
+from disagg.tasks.grasp import mdp
+from disagg.tasks.grasp.oracle import GraspOracle, OracleCfg
+
+STATE = "Disagg-Grasp-KukaAllegro-State"
+NUM_ENVS = 3  # objects 000_cuboid, 001_cylinder, 002_sphere
+UNREACHABLE_M = 1.0
+"""A lift check height no object reaches by the check: every world must start a new attempt then."""
+
+
+def _run(oracle_cfg: OracleCfg):
+  """Steps the oracle to shortly after its lift check; returns the env, the oracle and each world's
+  highest object bottom above its grasp-time height [m] after the lift started."""
+  cfg = task_cfg(STATE)
+  cfg.action = "palm"
+  env = make_env(STATE, NUM_ENVS, cfg=cfg, seed=0)
+  env.reset()
+  oracle = GraspOracle(env, cfg.table.goal, oracle_cfg)
+  steps = round((oracle._t_lift + oracle_cfg.lift_check_s + 0.2) / env.step_dt)
+  rise = torch.full((NUM_ENVS,), -1.0)
+  for step in range(steps):
+    env.step(oracle())
+    if (step + 1) * env.step_dt > oracle._t_lift:
+      _, bottom, _, _ = oracle._object_shape()
+      rise = torch.maximum(rise, (bottom - oracle._grasp_bottom).cpu())
+  return env, oracle, rise
+
+
+def test_the_oracle_lifts_objects_and_retries_only_those_it_missed():
+  env, oracle, rise = _run(OracleCfg())
+  lifted = rise > oracle.cfg.lift_check_height
+  assert lifted.any(), rise
+  assert (oracle._attempt_start[lifted] == 0).all(), "a lifted object must not start a new attempt"
+  assert (oracle._attempt_start[~lifted] > 0).all(), "a missed object must start a new attempt"
+
+
+def test_an_object_not_up_at_the_check_starts_a_new_attempt():
+  env, oracle, rise = _run(OracleCfg(lift_check_height=UNREACHABLE_M))
+  t_check = oracle._t_lift + oracle.cfg.lift_check_s
+  torch.testing.assert_close(oracle._attempt_start, torch.full((NUM_ENVS,), t_check), atol=2 * env.step_dt, rtol=0)
+  # the new attempt opens the hand and heads back over the object
+  action = oracle()
+  assert torch.equal(action[:, 6:], oracle._open)
+  palm = mdp.hand_points(env)[:, 0]
+  assert (palm[:, 2] > oracle._grasp_bottom + oracle.cfg.palm_height).all(), palm
+
+
+def test_bad_oracle_timings_are_refused():
+  with pytest.raises(ValueError, match="OracleCfg.lift_check_s -1"):
+    OracleCfg(lift_check_s=-1)
