@@ -3,7 +3,7 @@
 Same env-step budget (num_envs x horizon x iterations), same networks (MLP actor and critic of mjlab's
 cartpole config, (64, 64) ELU) and observation normalization on or off for all (`--normalize-obs`; mjlab's
 config has it off). Three learners: rsl_rl with mjlab's cartpole config, disagg with the same PPO settings
-where both have them (actions unclipped and raw, unnormalized values, as mjlab's), and disagg with its own defaults (DextrAH's rl_games
+where both have them (actions unclipped, raw unnormalized values and the std itself learned, as mjlab's), and disagg with its own defaults (DextrAH's rl_games
 settings: PPOCfg() but for the horizon). 3 seeds each. Each final policy is then run deterministically for
 one full episode on fresh envs; the table gives the mean episode return and the wall-clock per iteration.
 
@@ -13,6 +13,7 @@ one full episode on fresh envs; the table gives the mean episode return and the 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import statistics
@@ -90,8 +91,10 @@ def run_disagg(args, seed: int, defaults: bool = False) -> tuple[float, float]:
                  learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm,
                  clip_actions=ref.clip_actions or 0.0, clip_grad_per_network=args.clip_grad_per_network,
                  normalize_value=False)  # rsl_rl learns raw values (and clips them by clip_param)
+  dist = ref.actor.distribution_cfg or {}
   model = ModelCfg(actor_rnn_hidden=0, actor_mlp=hidden, critic_rnn_hidden=0, critic_mlp=tuple(ref.critic.hidden_dims),
-                   init_log_std=0.0, normalize_obs=args.normalize_obs)
+                   init_log_std=math.log(dist.get("init_std", 1.0)), normalize_obs=args.normalize_obs,
+                   std_type="log" if defaults else dist.get("std_type", "scalar"))  # rsl_rl learns the std itself
   envs = make_env_group(TASK, args.num_envs, args.device, seed)
   learner = Learner(envs, LearnerCfg(ppo=ppo, model=model), args.device, seed=seed)
   start = time.perf_counter()

@@ -120,3 +120,20 @@ def test_sequence_replay_equals_stepping(pattern):
   assert grads.keys() == ref_grads.keys() and any(n.startswith("actor_core.") for n in grads)
   for name, grad in grads.items():
     torch.testing.assert_close(grad, ref_grads[name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+@pytest.mark.parametrize("std_type", ["log", "scalar"])
+def test_both_std_parameterizations_give_the_same_gaussian_and_learn(std_type):
+  """`std_type="scalar"` (rsl_rl's) learns the std itself, "log" its log; both start at exp(init_log_std)
+  and get a gradient from the PPO loss."""
+  torch.manual_seed(0)
+  policy = Policy(SPEC, small_model(std_type=std_type, init_log_std=-0.5), ("proprio", "depth"),
+                  ("proprio", "privileged"))
+  param = policy.log_std if std_type == "log" else policy.std_param
+  torch.testing.assert_close(policy.action_log_std(), torch.full((3,), -0.5))
+  ppo = PPO(policy, PPOCfg(), "cpu")
+  batch = minibatch()
+  mean, _ = ppo.evaluate(batch)
+  ppo.distribution(mean).log_prob(batch["actions"]).sum(-1).mean().backward()
+  assert param.grad is not None and param.grad.abs().sum() > 0
+  assert {n for n, _ in policy.named_parameters()} >= {"std_param" if std_type == "scalar" else "log_std"}

@@ -8,6 +8,7 @@ from pathlib import Path
 from disagg.capacity.measure import measure_figures, model_key
 from disagg.capacity.plan import Figures, Node, plan, render
 from disagg.config import PlanCfg, TaskSelect
+from disagg.rl.models import ModelCfg
 from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES
 
 DEFAULT_TASK = TaskSelect.task
@@ -31,6 +32,9 @@ def load_figures(path: Path, cfg: PlanCfg) -> Figures:
       raise ValueError(f"--from {path}: figures of --{name} {getattr(fig, name)}, not {asked}")
   want = json.loads(model_key(cfg.learner.model, cfg.learner.ppo, _groups(cfg)))
   have = json.loads(fig.model)
+  # A model field added after the figures were saved counts as its default there.
+  defaults = json.loads(model_key(ModelCfg(), cfg.learner.ppo))["model"]
+  have["model"] = {k: have.get("model", {}).get(k, v) for k, v in defaults.items()} | have.get("model", {})
   if want != have:
     models = want.get("model", {}), have.get("model", {})
     differ = sorted({k for k in {*models[0], *models[1]} if models[0].get(k) != models[1].get(k)}

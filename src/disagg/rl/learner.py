@@ -177,7 +177,7 @@ class Learner:
     cfg, storage, envs = self.cfg.ppo, self.storage, self.envs
     phases, n = storage.phases, envs.spec.num_envs
     self.ppo.begin_rollout()
-    std = self.policy.log_std.exp()
+    std = self.policy.action_log_std().exp()
     waited = 0.0
     pending: list[dict | None] = [None] * phases  # each phase's next LSTM state, applied with its outcome
 

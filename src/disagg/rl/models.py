@@ -11,6 +11,7 @@ become float only here.
 from __future__ import annotations
 
 import math
+from typing import Literal
 from dataclasses import dataclass
 
 import torch
@@ -23,6 +24,8 @@ from disagg.rl.normalizers import RunningNorm
 State = tuple[torch.Tensor, torch.Tensor]
 """LSTM (h, c), each [layers, N, hidden]; empty tensors for an MLP."""
 _NO_STATE: State = (torch.zeros(0), torch.zeros(0))
+MIN_STD = 1e-6
+"""Floor of a `std_type="scalar"` std (rsl_rl's)."""
 """What a feed-forward core is given when a mini-batch carries no states."""
 
 
@@ -52,6 +55,9 @@ class ModelCfg:
   """Critic MLP after the LSTM."""
   init_log_std: float = 0.0
   """Initial log standard deviation of the Gaussian."""
+  std_type: Literal["log", "scalar"] = "log"
+  """What the Gaussian's learned std parameter is: its log (rl_games, DextrAH) or the std itself (rsl_rl's
+  default, clamped at `MIN_STD`)."""
   normalize_obs: bool = True
   """Normalize vector observation groups by running mean / std (images never are)."""
   obs_clip: float = 0.0
@@ -204,10 +210,20 @@ class Policy(nn.Module):
     self.actor_core = RecurrentCore(actor_in, cfg.actor_rnn_hidden, cfg.actor_rnn_layers)
     self.actor_mlp = mlp([self.actor_core.out_dim, *cfg.actor_mlp])
     self.mu = nn.Linear(cfg.actor_mlp[-1] if cfg.actor_mlp else self.actor_core.out_dim, spec.action_dim)
-    self.log_std = nn.Parameter(torch.full((spec.action_dim,), cfg.init_log_std))
+    self.std_type = cfg.std_type
+    if cfg.std_type == "log":
+      self.log_std = nn.Parameter(torch.full((spec.action_dim,), cfg.init_log_std))
+    else:
+      self.std_param = nn.Parameter(torch.full((spec.action_dim,), math.exp(cfg.init_log_std)))
     self.critic_core = RecurrentCore(critic_in, cfg.critic_rnn_hidden, cfg.critic_rnn_layers)
     self.critic_mlp = mlp([self.critic_core.out_dim, *cfg.critic_mlp])
     self.value = nn.Linear(cfg.critic_mlp[-1] if cfg.critic_mlp else self.critic_core.out_dim, 1)
+
+  def action_log_std(self) -> torch.Tensor:
+    """[A] the Gaussian's log std, from whichever parameter `std_type` learns."""
+    if self.std_type == "log":
+      return self.log_std
+    return self.std_param.clamp(min=MIN_STD).log()
 
   @property
   def recurrent(self) -> bool:

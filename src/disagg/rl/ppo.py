@@ -121,7 +121,7 @@ class PPO:
     return self.value_norm(value) if self.value_norm is not None else value
 
   def distribution(self, mean: torch.Tensor) -> torch.distributions.Normal:
-    return torch.distributions.Normal(mean, self.policy.log_std.exp().expand_as(mean))
+    return torch.distributions.Normal(mean, self.policy.action_log_std().exp().expand_as(mean))
 
   def evaluate(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """Replay sequences [L, B, ...] from their stored first-step states -> means [L, B, A], values [L, B]."""
@@ -189,7 +189,7 @@ class PPO:
         entropy = dist.entropy().sum(-1).mean()
         loss = (policy_loss + 0.5 * cfg.value_coef * value_loss - cfg.entropy_coef * entropy
                 + cfg.bounds_coef * bounds_loss)
-        kl = self.kl(batch["mean"], self._rollout_log_std, mean.detach(), self.policy.log_std.detach())
+        kl = self.kl(batch["mean"], self._rollout_log_std, mean.detach(), self.policy.action_log_std().detach())
         if self.collective is not None:
           kl = self.collective.sum(kl) / self.collective.size
         # As rsl_rl: this mini-batch's KL sets the rate of its own step.
@@ -210,7 +210,7 @@ class PPO:
 
   def begin_rollout(self) -> None:
     """Remember the log-std the rollout samples with (for the KL against it)."""
-    self._rollout_log_std = self.policy.log_std.detach().clone()
+    self._rollout_log_std = self.policy.action_log_std().detach().clone()
 
   @staticmethod
   def kl(old_mean, old_log_std, new_mean, new_log_std) -> torch.Tensor:
