@@ -7,7 +7,7 @@ import sys
 
 import tyro
 
-from disagg.config import EvalCfg, PlanCfg, PlayCfg, TrainCfg
+from disagg.config import EvalCfg, PlanCfg, PlayCfg, PlotCfg, TrainCfg
 
 QUIET_ENV = "MJLAB_WARP_QUIET"
 """Set to 0 to see Warp report every kernel module it loads or compiles."""
@@ -64,8 +64,15 @@ def plan(cfg: PlanCfg, argv: list[str]) -> int:
   return 0
 
 
+def plot(cfg: PlotCfg, argv: list[str]) -> int:
+  from disagg.eval.plot import run_plot
+
+  print(f"[disagg] wrote {run_plot(cfg)}")
+  return 0
+
+
 COMMANDS = {"train": (TrainCfg, train), "play": (PlayCfg, play), "eval": (EvalCfg, evaluate),
-            "plan": (PlanCfg, plan)}
+            "plan": (PlanCfg, plan), "plot": (PlotCfg, plot)}
 
 
 def main(argv: list[str] | None = None) -> int:

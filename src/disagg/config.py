@@ -168,3 +168,21 @@ class PlanCfg:
   """The two mini-batch env counts whose learner peak gives the per-env slope (best each >= 2 encoder chunks)."""
   sim_steps: int = 5
   """Timed simulator steps per world count (after 2 untimed)."""
+
+
+@dataclass
+class PlotCfg:
+  """`disagg plot`: learning curves of `disagg train` runs against env steps, one panel per tag, one colour
+  per group (its runs' mean, and a min..max band), as a PNG."""
+
+  run_dirs: tyro.conf.Positional[tuple[Path, ...]] = ()
+  """`disagg train --log-dir` folders to plot."""
+  out: Path = Path("plot.png")
+  """The PNG to write."""
+  group: str = ""
+  """Comma-separated NAME=GLOB: the runs whose path matches GLOB form group NAME (e.g.
+  dp=runs/*/dp/*,disagg=runs/*/disagg/*); a run no group takes is a group of its own; one two take is refused."""
+  tags: str = "success/instant,episode/return,adr/level"
+  """Comma-separated scalar tags to plot, one panel each."""
+  title: str = ""
+  """Figure title (default: what the line and the band show)."""

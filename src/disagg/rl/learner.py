@@ -251,7 +251,9 @@ class Learner:
     self.iteration += 1
     elapsed = time.perf_counter() - start
     steps = self.cfg.ppo.horizon * self.envs.spec.num_envs
-    stats |= {"perf/env_steps_per_s": steps / elapsed, "perf/collect_s": collect, "perf/update_s": elapsed - collect,
+    # perf/env_steps: every learner's env steps since the run's first iteration (the x axis of `disagg plot`)
+    stats |= {"perf/env_steps": float(self.iteration * self.cfg.ppo.horizon * self.total_envs),
+              "perf/env_steps_per_s": steps / elapsed, "perf/collect_s": collect, "perf/update_s": elapsed - collect,
               "perf/storage_bytes": float(self.storage.nbytes()), "perf/learner_memory_bytes": float(self.memory_bytes())}
     return stats
 
