@@ -52,3 +52,31 @@ def test_the_table2_protocol_runs_dp_and_disaggregated_tiny_runs_on_cpu(tmp_path
   assert [r["mode"] for r in rows] == ["dp", "disagg"] and all(len(r["adr_inc"]) == 1 for r in rows)
   for mode in ("dp", "disagg"):
     assert (tmp_path / "80x60" / mode / "seed0" / "last.pt").is_file()
+
+
+def test_the_capacity_protocol_prints_table1_from_saved_figures(tmp_path, capsys):
+  import capacity
+
+  figures = Path(__file__).resolve().parents[1] / "benchmarks" / "figures"
+  out = tmp_path / "capacity"
+  assert capacity.main(["--from", str(figures / "plan_cpu_160x120.json"), str(figures / "plan_cpu_320x240.json"),
+                        "--out", str(out)]) == 0
+  text = capsys.readouterr().out
+  assert "| 160x120 | 143,068 | 4,096 | 58,086 | 8,400 | 2+2: 116,174 |" in text  # the figures' plan, the paper's
+  assert "| 320x240 | 38,400 | 1,024 | 14,655 | 2,100 |" in text
+  rows = json.loads((out / "table.json").read_text())
+  assert {(r["resolution"], r["mode"]) for r in rows} >= {("160x120", "DP"), ("160x120", "3+1"), ("320x240", "2+2")}
+  assert len(rows) == 2 * 7  # DP and the six splits S + L <= 4, per resolution
+  assert (out / "table.md").read_text().strip() == text.split("[capacity]")[0].strip()
+
+
+def test_the_capacity_protocol_refuses_a_figure_count_or_a_file_of_another_resolution(tmp_path, capsys):
+  import capacity
+
+  figures = Path(__file__).resolve().parents[1] / "benchmarks" / "figures"
+  with pytest.raises(SystemExit, match="give one file per resolution"):
+    capacity.main(["--from", str(figures / "plan_cpu_160x120.json"), "--out", str(tmp_path / "a")])
+  with pytest.raises(SystemExit, match="figures of --resolution 160x120, not 320x240"):
+    capacity.main(["--from", str(figures / "plan_cpu_160x120.json"), str(figures / "plan_cpu_160x120.json"),
+                   "--out", str(tmp_path / "b")])
+  assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

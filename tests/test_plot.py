@@ -64,3 +64,25 @@ def test_bad_input_is_refused_by_name_and_nothing_is_written(runs, capsys, args,
   assert code == 2
   assert message.format(runs=runs) in capsys.readouterr().err
   assert not out.exists() and not out.parent.exists()
+
+
+def _old_run(path, summary: dict | None):
+  """A log folder written before `perf/env_steps` was logged: its x axis comes from summary.json."""
+  from torch.utils.tensorboard import SummaryWriter
+
+  with SummaryWriter(log_dir=str(path)) as writer:
+    for it in (1, 2):
+      writer.add_scalar("adr/level", 0.1 * it, it)
+  if summary is not None:
+    (path / "summary.json").write_text(json.dumps(summary))
+
+
+def test_a_run_without_logged_env_steps_takes_them_from_its_summary(tmp_path, capsys):
+  _old_run(tmp_path / "old", {"env_steps": 200, "iterations": 2})
+  x, y = load_run(tmp_path / "old", ("adr/level",))["adr/level"]
+  assert list(x) == [100.0, 200.0] and list(y) == pytest.approx([0.1, 0.2])
+  _old_run(tmp_path / "bare", None)
+  out = tmp_path / "bare.png"
+  assert main(["plot", str(tmp_path / "bare"), "--out", str(out), "--tags", "adr/level"]) == 2
+  assert "bare: no perf/env_steps scalar and no summary.json" in capsys.readouterr().err
+  assert not out.exists()

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from disagg.capacity.measure import measure_figures, model_key
-from disagg.capacity.plan import Figures, Node, plan, render
+from disagg.capacity.plan import Figures, Node, Row, plan, render
 from disagg.config import PlanCfg, TaskSelect
 from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES
 
@@ -50,8 +50,9 @@ def measure_here(cfg: PlanCfg) -> Figures:
                          tuple(cfg.sim_envs), tuple(cfg.minibatch_envs), cfg.sim_steps, groups=_groups(cfg))
 
 
-def run_plan(cfg: PlanCfg) -> str:
-  """The plan's table (and, with --save, the figures written)."""
+def plan_rows(cfg: PlanCfg) -> tuple[list[Row], Figures, Node, str]:
+  """The plan's rows, the figures they rest on, the node and the mini-batch mode in words (and, with
+  --save, the figures written)."""
   node = Node(cfg.gpus, cfg.gpu_memory * 1e9, cfg.nodes)
   ppo = cfg.learner.ppo
   if ppo.num_minibatches is not None and ppo.minibatch_samples is not None:
@@ -69,4 +70,9 @@ def run_plan(cfg: PlanCfg) -> str:
     count = ppo.num_minibatches or DEFAULT_NUM_MINIBATCHES
     mode = f"{count} mini-batches per epoch (each 1/{count} of the envs: the mini-batch peak grows with them)"
     rows = plan(fig, node, num_minibatches=count)
-  return render(rows, fig, node, mode)
+  return rows, fig, node, mode
+
+
+def run_plan(cfg: PlanCfg) -> str:
+  """The plan's table (and, with --save, the figures written)."""
+  return render(*plan_rows(cfg))
