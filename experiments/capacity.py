@@ -87,7 +87,8 @@ def parse(argv: list[str] | None = None):
   parser.add_argument("--minibatch-samples", type=int, default=None,
                       help="a fixed mini-batch sample count instead (DextrAH: 16384)")
   parser.add_argument("--device", default="cuda", help="device to measure on (without --from)")
-  parser.add_argument("--save-figures", action="store_true", help="write the measured figures to OUT/figures_<res>.json")
+  parser.add_argument("--save-figures", action="store_true",
+                      help="write the measured figures to OUT/figures_<res>.json")
   parser.add_argument("--out", type=Path, default=Path("runs/capacity"))
   args = parser.parse_args(argv)
   if args.from_files is not None and len(args.from_files) != len(args.resolutions):
