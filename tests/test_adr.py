@@ -93,7 +93,7 @@ def test_resume_restores_the_level_and_the_resets_counted(tmp_path):
     Learner(ToldSuccessEnvs(rate=1.0), _cfg(increments=20), "cpu").load(tmp_path / "ckpt.pt")
 
 
-def test_the_grasp_env_widens_its_live_ranges_and_anneals_its_rewards():
+def test_the_grasp_env_widens_its_live_ranges_and_anneals_its_rewards(capsys):
   from disagg.tasks import make_env, task_cfg
   from disagg.tasks.grasp import mdp
 
@@ -105,6 +105,8 @@ def test_the_grasp_env_widens_its_live_ranges_and_anneals_its_rewards():
   assert events.get_term_cfg("friction").params["ranges"] == pytest.approx(half.friction_scale)
   assert events.get_term_cfg("pd_gains").params["kp_range"] == pytest.approx(half.joint_stiffness_scale)
   assert events.get_term_cfg("wrench").params["max_accel"] == pytest.approx(half.wrench_accel)
+  said = capsys.readouterr().err  # a level change prints what the live terms now use
+  assert "envs 0..3: ADR 0.500" in said and f"disturbance <= {half.wrench_accel:.2f} m/s^2" in said, said
   assert obs.get_term_cfg("proprio", "joint_pos").noise.n_max == pytest.approx(half.joint_pos_noise)
   assert obs.get_term_cfg("object", "pose").params["pos_bias"] == pytest.approx(half.object_pos_bias)
   r = cfg.rewards

@@ -13,6 +13,8 @@ After every `step`, `extras` holds, besides mjlab's `log`:
 
 from __future__ import annotations
 
+import sys
+
 import torch
 from mjlab.envs import ManagerBasedRlEnv
 
@@ -30,6 +32,7 @@ class GraspEnv(ManagerBasedRlEnv):
     built without randomization, e.g. for play; `set_adr_level` then changes nothing)."""
     self._goal = goal
     self._task = task
+    self.env_offset = env_offset
     self.adr_progress = 0.0
     """The ADR progress (k / K) whose ranges the env randomizes with."""
     self._success_threshold = success_threshold
@@ -59,7 +62,19 @@ class GraspEnv(ManagerBasedRlEnv):
     if self._task is None:
       return
     apply_adr(self, self._task, alpha)
-    self.adr_progress = alpha
+    changed, self.adr_progress = alpha != self.adr_progress, alpha
+    if changed:
+      print(f"[disagg] envs {self.env_offset}..{self.env_offset + self.num_envs - 1}: ADR {alpha:.3f}, "
+            f"{self.live_ranges()}", file=sys.stderr, flush=True)
+
+  def live_ranges(self) -> str:
+    """A few of the ranges the env's terms use now, read from the live term configs."""
+    events = self.event_manager
+    spawn = events.get_term_cfg("reset_object").params["pose_range"]
+    friction = events.get_term_cfg("object_friction").params["ranges"]
+    accel = events.get_term_cfg("wrench").params["max_accel"]
+    return (f"spawn x {tuple(round(v, 3) for v in spawn['x'])}, friction x{tuple(round(v, 3) for v in friction)}, "
+            f"disturbance <= {accel:.2f} m/s^2")
 
   def _reset_idx(self, env_ids: torch.Tensor | None = None) -> None:
     # Called on the terminal state, before mjlab resets it: keep what the episode ended with.
