@@ -42,7 +42,7 @@ def test_eval_runs_a_checkpoint_at_its_own_adr_level(tmp_path):
   from disagg.tasks import make_env
   from test_ppo import small_model
 
-  learner = Learner(LocalEnvs(make_env(STATE, 2, seed=0)), LearnerCfg(ppo=PPOCfg(horizon=4, seq_len=4),
+  learner = Learner(LocalEnvs(make_env(STATE, 2, seed=0)), LearnerCfg(ppo=PPOCfg(horizon=4, seq_len=4, num_minibatches=1),
                                                                        model=small_model()), "cpu")
   learner.adr.level = 10  # of 50
   learner.save(tmp_path / "ckpt.pt")
