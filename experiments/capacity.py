@@ -15,7 +15,6 @@ table is printed and written to OUT/table.md and OUT/table.json.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -107,10 +106,10 @@ def main(argv: list[str] | None = None) -> int:
   except ValueError as err:
     raise SystemExit(f"capacity: {err}") from err
   print(text)
-  args.out.mkdir(parents=True, exist_ok=True)
-  (args.out / "table.md").write_text(text + "\n")
-  (args.out / "table.json").write_text(json.dumps(rows, indent=2) + "\n")
-  print(f"[capacity] wrote {args.out / 'table.md'} and {args.out / 'table.json'}")
+  from disagg.eval.logs import write_table
+
+  md, js = write_table(args.out, text, rows)
+  print(f"[capacity] wrote {md} and {js}")
   return 0
 
 

@@ -140,10 +140,10 @@ def main(argv: list[str] | None = None) -> int:
         train(args, resolution, mode, total, seed)
   text, rows = table(args, envs)
   print(text)
-  args.out.mkdir(parents=True, exist_ok=True)
-  (args.out / "table.md").write_text(text + "\n")
-  (args.out / "table.json").write_text(json.dumps(rows, indent=2) + "\n")
-  print(f"[table2] wrote {args.out / 'table.md'} and {args.out / 'table.json'}")
+  from disagg.eval.logs import write_table
+
+  md, js = write_table(args.out, text, rows)
+  print(f"[table2] wrote {md} and {js}")
   return 0
 
 

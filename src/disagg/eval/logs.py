@@ -1,7 +1,9 @@
-"""Reading a run's TensorBoard scalars back (benchmarks, experiment protocols and plots use this)."""
+"""Reading a run's TensorBoard scalars back, and writing a protocol's table (benchmarks, experiment
+protocols and plots use these)."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 
@@ -13,3 +15,12 @@ def read_scalars(log_dir: Path, prefix: str = "") -> dict[str, list[tuple[int, f
   events.Reload()
   return {tag: [(e.step, e.value) for e in events.Scalars(tag)]
           for tag in events.Tags()["scalars"] if tag.startswith(prefix)}
+
+
+def write_table(out: Path, text: str, rows) -> tuple[Path, Path]:
+  """Write a protocol's table as `out`/table.md (`text`) and `out`/table.json (`rows`); returns both paths."""
+  out.mkdir(parents=True, exist_ok=True)
+  md, js = out / "table.md", out / "table.json"
+  md.write_text(text + "\n")
+  js.write_text(json.dumps(rows, indent=2) + "\n")
+  return md, js
