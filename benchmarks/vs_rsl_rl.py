@@ -94,7 +94,8 @@ def run_disagg(args, seed: int, defaults: bool = False) -> tuple[float, float]:
   dist = ref.actor.distribution_cfg or {}
   model = ModelCfg(actor_rnn_hidden=0, actor_mlp=hidden, critic_rnn_hidden=0, critic_mlp=tuple(ref.critic.hidden_dims),
                    init_log_std=math.log(dist.get("init_std", 1.0)), normalize_obs=args.normalize_obs,
-                   std_type="log" if defaults else dist.get("std_type", "scalar"))  # rsl_rl learns the std itself
+                   std_type="log" if defaults else dist.get("std_type", "scalar"),  # rsl_rl learns the std itself
+                   obs_norm_every_step=args.obs_norm_every_step, obs_norm_warm_start=args.obs_norm_warm_start)
   envs = make_env_group(TASK, args.num_envs, args.device, seed)
   learner = Learner(envs, LearnerCfg(ppo=ppo, model=model), args.device, seed=seed)
   start = time.perf_counter()
@@ -110,6 +111,8 @@ def run_disagg(args, seed: int, defaults: bool = False) -> tuple[float, float]:
 
 
 def main() -> None:
+  from disagg.rl import ModelCfg
+
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--num-envs", type=int, default=256)
   parser.add_argument("--horizon", type=int, default=32, help="steps per env per iteration (mjlab cartpole config)")
@@ -119,6 +122,10 @@ def main() -> None:
   parser.add_argument("--device", default="cpu")
   parser.add_argument("--normalize-obs", action=argparse.BooleanOptionalAction, default=False,
                       help="running mean / std observation normalization in every learner (mjlab's config: off)")
+  parser.add_argument("--obs-norm-every-step", action=argparse.BooleanOptionalAction,
+                      default=ModelCfg.obs_norm_every_step, help="disagg: fold each step into the statistics (rsl_rl)")
+  parser.add_argument("--obs-norm-warm-start", action=argparse.BooleanOptionalAction,
+                      default=ModelCfg.obs_norm_warm_start, help="disagg: start the statistics from the reset states")
   parser.add_argument("--clip-grad-per-network", action=argparse.BooleanOptionalAction, default=True,
                       help="disagg (mjlab settings): clip the actor's and critic's gradient norms separately")
   parser.add_argument("--learners", nargs="+", default=["disagg", "defaults", "rsl_rl"],
@@ -138,7 +145,9 @@ def main() -> None:
   budget = args.num_envs * args.horizon * args.iterations
   print(f"\n{TASK} on {args.device} ({platform.machine()}, {os.cpu_count()} cores): {args.num_envs} envs x "
         f"{args.horizon} steps x {args.iterations} iterations = {budget:,} env steps, seeds {args.seeds}, "
-        f"observation normalization {'on' if args.normalize_obs else 'off'}")
+        f"observation normalization {'on' if args.normalize_obs else 'off'}"
+        + (f" (disagg: every step {args.obs_norm_every_step}, warm start {args.obs_norm_warm_start})"
+           if args.normalize_obs else ""))
   print("| learner | final return (mean +- std over seeds) | per seed | s / iteration |")
   print("|---|---|---|---|")
   for name, values in results.items():

@@ -18,7 +18,10 @@ def small_model(**kw):
 def test_first_epoch_minibatches_reproduce_the_rollout_log_probs():
   envs = PixelReachEnvs(12, seed=1)  # episodes of 8 steps end inside the 4-step sequences' horizon of 12
   ppo = PPOCfg(horizon=12, seq_len=4, num_minibatches=3)
-  learner = Learner(envs, LearnerCfg(ppo=ppo, model=small_model(actor_rnn_layers=2)), "cpu", seed=0)
+  # Statistics folded in once per rollout, after it: the rollout acts on the statistics the update replays with.
+  # (Folded in every step, as rsl_rl and our default, they move under the rollout, as they do for rsl_rl.)
+  model = small_model(actor_rnn_layers=2, obs_norm_every_step=False)
+  learner = Learner(envs, LearnerCfg(ppo=ppo, model=model), "cpu", seed=0)
   learner.rollout()
   learner.rollout()  # the second rollout starts mid-episode with a non-zero carried state
   storage = learner.storage
@@ -126,9 +129,9 @@ class ScriptedEnvs(EnvGroup):
                      episode_return=zeros, episode_length=zeros.long(), episode_success=terminated & False)
 
 
-def _scripted_learner(**ppo):
+def _scripted_learner(model=None, **ppo):
   cfg = LearnerCfg(ppo=PPOCfg(horizon=4, seq_len=4, num_minibatches=1, gamma=0.5, **ppo),
-                   model=small_model(actor_rnn_hidden=0, critic_rnn_hidden=0))
+                   model=small_model(actor_rnn_hidden=0, critic_rnn_hidden=0, **(model or {})))
   return Learner(ScriptedEnvs(), cfg, "cpu", seed=0)
 
 
@@ -142,22 +145,36 @@ def test_time_outs_bootstrap_unless_also_terminated():
   assert storage.dones[2].tolist() == [True, True, True]
 
 
-def test_normalizer_warm_starts_on_reset_and_includes_the_rollout_before_the_update(monkeypatch):
-  learner = _scripted_learner()
+@pytest.mark.parametrize("every_step, warm_start", [(True, False), (False, True), (False, False)])
+def test_normalizer_statistics_hold_what_the_rollout_received_before_the_update(monkeypatch, every_step, warm_start):
+  """Every step (rsl_rl's process_env_step, our default) the statistics take that step's observations; once
+  per rollout they take the stored rollout after it; a warm start adds the reset observations first."""
+  learner = _scripted_learner(model=dict(obs_norm_every_step=every_step, obs_norm_warm_start=warm_start))
   norm = learner.policy.norms["proprio"]
-  assert norm.count.item() == 3 and norm.mean.item() == pytest.approx(1.0)  # the reset observations 0, 1, 2
-  seen = {}
-  update = learner.ppo.update
+  reset = torch.arange(3.0)  # the reset observations 0, 1, 2
+  assert norm.count.item() == (3 if warm_start else 0)
+  seen, during = {}, []
+  update, act = learner.ppo.update, learner.policy.act
 
   def spy(storage, generator):
-    seen["count"], seen["mean"] = norm.count.item(), norm.mean.item()
+    seen["count"], seen["mean"], seen["var"] = norm.count.item(), norm.mean.item(), norm.var.item()
     return update(storage, generator)
 
+  def acting(*args):
+    during.append(norm.count.item())
+    return act(*args)
+
   monkeypatch.setattr(learner.ppo, "update", spy)
+  monkeypatch.setattr(learner.policy, "act", acting)
   learner.iterate(1)
-  rollout = torch.arange(3.0) + 10 * torch.arange(4.0)[:, None]  # steps 0..3 as the storage holds them
-  assert seen["count"] == 3 + 12
-  assert seen["mean"] == pytest.approx((3.0 + rollout.sum().item()) / 15)
+  steps = torch.arange(3.0) + 10 * torch.arange(5.0)[:, None]  # what the env returned at steps 0 (reset) .. 4
+  folded = steps[1:] if every_step else steps[:4]  # received one by one, or the storage's steps 0..3
+  folded = torch.cat([reset, folded.flatten()]) if warm_start else folded.flatten()
+  assert seen["count"] == len(folded)
+  assert seen["mean"] == pytest.approx(folded.mean().item())
+  assert seen["var"] == pytest.approx(folded.var(unbiased=False).item())
+  # The rollout acted on statistics that grew step by step, or on one set throughout.
+  assert during[:4] == ([0, 3, 6, 9] if every_step else [3.0 if warm_start else 0.0] * 4)
 
 
 def test_kl_of_diagonal_gaussians():

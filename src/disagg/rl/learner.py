@@ -148,8 +148,8 @@ class Learner:
     if cfg.adr.enabled:
       envs.set_adr_level(self.adr.level, self.adr.increments)
     reset_obs = envs.reset()
-    # Warm start: the first rollout acts on observations normalized by the reset states' statistics.
-    self.policy.update_normalizers(reset_obs, collective.sum if collective is not None else None)
+    if cfg.model.obs_norm_warm_start:  # the first rollout acts on the reset states' statistics
+      self.policy.update_normalizers(reset_obs, collective.sum if collective is not None else None)
     self.obs = self._split_phases(reset_obs)  # per phase: {group: [its blocks, block_envs, ...]}
     self.state = self.policy.initial_state(spec.num_envs, self.device)
     self.starts = torch.ones(spec.num_envs, dtype=torch.bool, device=self.device)
@@ -203,6 +203,8 @@ class Learner:
           storage.put(full, new, p, dim=1)
       pending[p] = None
       self.obs[p] = batch.obs
+      if self.cfg.model.obs_norm_every_step:
+        self.policy.update_normalizers(batch.obs, self._reduce())
       storage.put(self.starts, done, p)
       self.stats.add(_on(batch, self.device), done)
 
@@ -245,8 +247,8 @@ class Learner:
     collect = time.perf_counter() - start
     stats |= self._adr_step(stats)
     self.ppo.linear_lr(self.iteration, total_iterations)
-    # As rsl_rl, the update already normalizes with statistics that include this rollout.
-    self.policy.update_normalizers(self.storage.obs, self.collective.sum if self.collective is not None else None)
+    if not self.cfg.model.obs_norm_every_step:  # as rsl_rl, the update normalizes with this rollout's statistics
+      self.policy.update_normalizers(self.storage.obs, self._reduce())
     stats |= self.ppo.update(self.storage, self.shuffle_generator)
     self.iteration += 1
     elapsed = time.perf_counter() - start

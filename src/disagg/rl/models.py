@@ -64,6 +64,14 @@ class ModelCfg:
   """Normalized observations are clipped to +- this many standard deviations (0: never, as rsl_rl)."""
   obs_eps: float = 1e-2
   """Added to the running std (rsl_rl's floor for near-constant inputs)."""
+  obs_norm_every_step: bool = True
+  """Fold every received step's observations into the statistics as it arrives (rsl_rl's
+  `process_env_step`), so the rollout acts on statistics that follow the states it reaches; False folds the
+  whole rollout in once, after it, before the update."""
+  obs_norm_warm_start: bool = False
+  """Start the statistics from the reset observations; rsl_rl starts from identity (mean 0, std 1). Reset
+  states are often nearly constant (a cartpole's velocities: std ~0.006), so a warm start amplifies the
+  first states the policy reaches by ~1/(std + eps)."""
   depth_near_mm: float = 500.0
   """Depth mapped to 0 [mm]."""
   depth_far_mm: float = 1300.0

@@ -27,7 +27,7 @@ class RunningNorm(nn.Module):
   def update(self, x: torch.Tensor, reduce=None) -> None:
     """Fold a batch [B, *shape] into the statistics; `reduce` (a cross-rank sum) makes the batch global."""
     x = x.reshape(-1, *self.mean.shape).double()
-    n = torch.tensor(float(x.shape[0]), dtype=torch.float64, device=x.device)
+    n = torch.full((), float(x.shape[0]), dtype=torch.float64, device=x.device)  # a fill: no host copy
     total_x = x.sum(dim=0)
     if reduce is not None:
       n, total_x = reduce(n), reduce(total_x)
