@@ -20,6 +20,9 @@ import torch
 from disagg.tasks.grasp import mdp
 from disagg.tasks.grasp.actions import SYNERGY_NAMES, PalmSynergyAction
 
+THUMB_SYNERGIES = ("thumb_opposition", "thumb_rotation")
+"""The synergies that move the thumb alone (`actions.SYNERGIES`)."""
+
 
 @dataclass
 class OracleCfg:
@@ -46,6 +49,9 @@ class OracleCfg:
   finger_offset: float = 0.03
   """How far from the knuckles toward the fingertips the object's centre sits at the grasp: midway
   between the claw's fingertips and thumb tip [m]."""
+  thumb_lead_s: float = 0.0
+  """The thumb closes this long before the fingers (within `close_s`): it stands as a wall the fingers
+  then push the object against, instead of both sides meeting it at once [s]."""
   lift_check_s: float = 0.6
   """This long after the lift starts (and from then on), an object that is not above the table starts a
   new attempt: the hand opens and the script begins again from the approach [s]."""
@@ -63,6 +69,8 @@ class OracleCfg:
     for name in ("approach_s", "descend_s", "close_s", "lift_s", "lift_check_s", "lift_check_height"):
       if getattr(self, name) <= 0:
         raise ValueError(f"OracleCfg.{name} {getattr(self, name)}: must be > 0")
+    if not 0 <= self.thumb_lead_s < self.close_s:
+      raise ValueError(f"OracleCfg.thumb_lead_s {self.thumb_lead_s}: must be in [0, close_s {self.close_s})")
     for name in ("open_hand", "closed_hand"):
       values = getattr(self, name)
       if len(values) != len(SYNERGY_NAMES) or any(abs(v) > 1 for v in values):
@@ -84,6 +92,8 @@ class GraspOracle:
     self._euler_hi = torch.tensor(palm.euler_hi, device=dev)
     self._open = torch.tensor(self.cfg.open_hand, device=dev).expand(n, -1)
     self._closed = torch.tensor(self.cfg.closed_hand, device=dev).expand(n, -1)
+    thumb = torch.tensor([name in THUMB_SYNERGIES for name in SYNERGY_NAMES], device=dev)
+    self._thumb_closed = torch.where(thumb, self._closed, self._open)  # [N, 5] thumb closed, fingers open
     self._vertices, self._geoms, self._valid = self._object_vertices()
     c = self.cfg
     self._t_descend, self._t_close = c.approach_s, c.approach_s + c.descend_s
@@ -200,5 +210,7 @@ class GraspOracle:
     lifted = torch.where(carry < 1.0, carried, palm + (self._goal - centre))
     pos = torch.where((t < self._t_close).unsqueeze(-1), above + descend * (grasp - above),
                       torch.where((t < self._t_lift).unsqueeze(-1), sunk, lifted))
-    hand = torch.where((t < self._t_close).unsqueeze(-1), self._open, self._closed)
+    hand = torch.where((t < self._t_close).unsqueeze(-1), self._open,
+                       torch.where((t < self._t_close + c.thumb_lead_s).unsqueeze(-1), self._thumb_closed,
+                                   self._closed))
     return torch.cat([self._pose_action(pos, self._yaw), hand], dim=-1)
