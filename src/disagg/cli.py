@@ -7,7 +7,7 @@ import sys
 
 import tyro
 
-from disagg.config import EvalCfg, PlanCfg, PlayCfg, PlotCfg, TrainCfg
+from disagg.config import EvalCfg, ExportCfg, PlanCfg, PlayCfg, PlotCfg, TrainCfg
 
 QUIET_ENV = "MJLAB_WARP_QUIET"
 """Set to 0 to see Warp report every kernel module it loads or compiles."""
@@ -71,8 +71,23 @@ def plot(cfg: PlotCfg, argv: list[str]) -> int:
   return 0
 
 
+def export(cfg: ExportCfg, argv: list[str]) -> int:
+  from disagg.rl.export import export as run_export
+
+  info = run_export(cfg.checkpoint, cfg.format, cfg.out, cfg.opset, cfg.check_steps)
+  def shapes(specs: list[dict]) -> str:
+    return ", ".join(f"{s['name']} [{', '.join(map(str, s['shape']))}] {s['dtype']}" for s in specs)
+
+  print(f"[disagg] wrote {cfg.out / info['file']} and export.json\n  inputs:  {shapes(info['inputs'])}\n"
+        f"  outputs: {shapes(info['outputs'])}")
+  if "check" in info:
+    diffs = ", ".join(f"{k} {v:.1e}" for k, v in info["check"]["max_abs_diff"].items())
+    print(f"  max |exported - PyTorch| over {info['check']['steps']} steps of {info['check']['envs']} envs: {diffs}")
+  return 0
+
+
 COMMANDS = {"train": (TrainCfg, train), "play": (PlayCfg, play), "eval": (EvalCfg, evaluate),
-            "plan": (PlanCfg, plan), "plot": (PlotCfg, plot)}
+            "plan": (PlanCfg, plan), "plot": (PlotCfg, plot), "export": (ExportCfg, export)}
 
 
 def main(argv: list[str] | None = None) -> int:

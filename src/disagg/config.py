@@ -186,3 +186,21 @@ class PlotCfg:
   """Comma-separated scalar tags to plot, one panel each."""
   title: str = ""
   """Figure title (default: what the line and the band show)."""
+
+
+@dataclass
+class ExportCfg:
+  """`disagg export`: a checkpoint's actor as one ONNX or TorchScript file for deployment (observation groups
+  in their env dtypes, normalization inside, the LSTM state as explicit inputs and outputs), with export.json
+  describing its inputs and outputs."""
+
+  checkpoint: Path = Path("runs/train/last.pt")
+  """The checkpoint to export (a `disagg train` policy; only its actor is written)."""
+  format: Literal["onnx", "torchscript"] = "onnx"
+  """onnx (for onnxruntime and other ONNX runtimes) or torchscript (torch.jit.load, no Python model code)."""
+  out: Path = Path("out/export")
+  """Folder for actor.onnx or actor.pt and export.json (made if new; files of those names are replaced)."""
+  opset: int = 18
+  """ONNX opset (18: the exporter's own; 17 goes through onnx's version converter)."""
+  check_steps: int = 6
+  """Steps of random observations on which the written file is compared with PyTorch (0: no check)."""
