@@ -13,11 +13,12 @@ from dataclasses import asdict
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from disagg.cli import main
 from disagg.envs.spec import EnvSpec, ObsSpec
 from disagg.rl import LearnerCfg, ModelCfg, Policy
-from disagg.rl.export import export
+from disagg.rl.export import LOADERS, export, exportable
 
 SPEC = EnvSpec(obs=(ObsSpec("proprio", (5,), "float32"), ObsSpec("privileged", (4,), "float32"),
                     ObsSpec("depth", (1, 12, 16), "uint16"), ObsSpec("stereo", (2, 3, 12, 16), "uint8")),
@@ -103,16 +104,39 @@ def max_diff(got: list[dict], want: list[dict]) -> dict[str, float]:
   return {k: max(float(np.abs(g[k] - w[k].numpy()).max()) for g, w in zip(got, want)) for k in want[0]}
 
 
+class Student(nn.Module):
+  """Stands for the stereo student: the same three members, and extra predictions beside the action."""
+
+  def __init__(self, policy: Policy) -> None:
+    super().__init__()
+    self.policy, self.actor_groups = policy, policy.actor_groups
+    self.object_head = nn.Linear(policy.actor_core.out_dim, 3)
+
+  def deploy_state(self, n: int, device):
+    return self.policy.deploy_state(n, device)
+
+  def deploy_step(self, obs, state, starts):
+    x, state = self.policy.actor_core(self.policy.actor_features(obs), state, starts)
+    return self.policy.mu(self.policy.actor_mlp(x)), state, {"object_pos": self.object_head(x), "aux": x[:, :2]}
+
+
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory):
-  """A recurrent image policy exported through the CLI, an MLP actor through `export`, both formats."""
+  """A recurrent image policy exported through the CLI, an MLP actor and a student-like model with extras
+  through `export`, both formats."""
   root = tmp_path_factory.mktemp("export")
-  policies = {"lstm": make_checkpoint(root / "lstm.pt", 16), "mlp": make_checkpoint(root / "mlp.pt", 0)}
-  for fmt in ("onnx", "torchscript"):
-    code = main(["export", "--checkpoint", str(root / "lstm.pt"), "--format", fmt, "--out", str(root / f"lstm_{fmt}")])
-    assert code == 0
-    export(root / "mlp.pt", fmt, root / f"mlp_{fmt}")
-  return root, policies
+  models = {"lstm": make_checkpoint(root / "lstm.pt", 16), "mlp": make_checkpoint(root / "mlp.pt", 0)}
+  models["student"] = Student(make_checkpoint(root / "student.pt", 16)).eval()
+  state = torch.load(root / "student.pt", weights_only=False)
+  torch.save(state | {"kind": "student"}, root / "student.pt")
+  with pytest.MonkeyPatch.context() as patch:
+    patch.setitem(LOADERS, "student", lambda path, state: exportable(models["student"], state, "student"))
+    for fmt in ("onnx", "torchscript"):
+      code = main(["export", "--checkpoint", str(root / "lstm.pt"), "--format", fmt, "--out", str(root / f"lstm_{fmt}")])
+      assert code == 0
+      for name in ("mlp", "student"):
+        export(root / f"{name}.pt", fmt, root / f"{name}_{fmt}")
+  return root, models
 
 
 def test_the_checkpoints_normalizers_and_episode_starts_matter(tmp_path):
@@ -131,18 +155,19 @@ def test_the_checkpoints_normalizers_and_episode_starts_matter(tmp_path):
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
-@pytest.mark.parametrize("actor", ["lstm", "mlp"])
+@pytest.mark.parametrize("actor", ["lstm", "mlp", "student"])
 def test_exported_actor_reproduces_deploy_step_over_a_rollout(exports, actor, fmt):
-  root, policies = exports
+  root, models = exports
   obs = observations()
-  want = reference(policies[actor], obs)
+  want = reference(models[actor], obs)
   got = deployed(root / f"{actor}_{fmt}", obs)
   diffs = max_diff(got, want)
   print(f"\n{actor} {fmt}: max |exported - deploy_step| over {STEPS} steps of {ENVS} envs: "
         + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
-  assert set(diffs) == ({"action", "h_out", "c_out"} if actor == "lstm" else {"action"})
+  assert set(diffs) == {"lstm": {"action", "h_out", "c_out"}, "mlp": {"action"},
+                        "student": {"action", "object_pos", "aux", "h_out", "c_out"}}[actor]
   assert all(v < TOLERANCE for v in diffs.values()), diffs
-  if actor == "lstm":  # the graph reads the state it is given: perturbed at step 9, actions change from there
+  if actor != "mlp":  # the graph reads the state it is given: perturbed at step 9, actions change from there
     perturbed = deployed(root / f"{actor}_{fmt}", obs, perturb_at=9)
     assert np.abs(perturbed[8]["action"] - got[8]["action"]).max() == 0.0
     assert np.abs(perturbed[9]["action"] - got[9]["action"]).max() > 1e-3
@@ -162,6 +187,13 @@ def test_export_json_describes_the_graph(exports):
 
   session = onnxruntime.InferenceSession(str(root / "lstm_onnx" / "actor.onnx"), providers=["CPUExecutionProvider"])
   assert [(i.name, i.type) for i in session.get_inputs()][1:3] == [("depth", "tensor(uint16)"), ("stereo", "tensor(uint8)")]
+  # A model's extra predictions are outputs after the action, in name order, each with its shape.
+  student = json.loads((root / "student_onnx" / "export.json").read_text())
+  assert [(o["name"], o["shape"]) for o in student["outputs"]] == [
+    ("action", ["N", 3]), ("aux", ["N", 2]), ("object_pos", ["N", 3]), ("h_out", [2, "N", 16]), ("c_out", [2, "N", 16])]
+  session = onnxruntime.InferenceSession(str(root / "student_onnx" / "actor.onnx"), providers=["CPUExecutionProvider"])
+  assert [o.name for o in session.get_outputs()] == [o["name"] for o in student["outputs"]]
+  assert student["kind"] == "student" and max(student["check"]["max_abs_diff"].values()) < TOLERANCE
   mlp = json.loads((root / "mlp_torchscript" / "export.json").read_text())
   assert [i["name"] for i in mlp["inputs"]] == list(ACTOR) and not mlp["recurrent"]
 
@@ -180,6 +212,8 @@ def _plain_pickle(path):
   (_plain_pickle, "not a checkpoint"),
   (lambda p: torch.save([1, 2, 3], p), "not a checkpoint (it holds a list, not a dict)"),
   (lambda p: torch.save({"policy": {}, "iteration": 3}, p), "not a disagg checkpoint (no 'version', 'spec', 'groups', 'config')"),
+  (lambda p: torch.save({"version": 2, "policy": {}, "spec": SPEC.to_dict(), "groups": {"actor": ["nope"], "critic": []},
+                         "config": {"model": {}}}, p), "its spec, config, groups and weights do not make a policy"),
   (lambda p: torch.save({"kind": "critic"}, p), "kind 'critic' cannot be exported (known: policy)"),
   (lambda p: None, "no such checkpoint"),
 ])

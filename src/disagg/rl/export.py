@@ -69,12 +69,19 @@ def _policy(path: Path, state: dict) -> Exportable:
   except (KeyError, TypeError, ValueError, RuntimeError) as err:
     raise ValueError(f"--checkpoint {path}: its spec, config, groups and weights do not make a policy "
                      f"({type(err).__name__}: {str(err).splitlines()[0]})") from err
-  clip = float(state["config"].get("ppo", {}).get("clip_actions", 0.0))
-  return Exportable(policy.eval(), spec, "policy", clip, state.get("iteration"))
+  return exportable(policy, state, "policy")
+
+
+def exportable(model: nn.Module, state: dict, kind: str) -> Exportable:
+  """A loaded model with what its checkpoint says about its env: the spec and the training's action clip."""
+  clip = float(state.get("config", {}).get("ppo", {}).get("clip_actions", 0.0))
+  return Exportable(model, EnvSpec.from_dict(state["spec"]), kind, clip, state.get("iteration"))
 
 
 LOADERS = {"policy": _policy}
-"""Checkpoint kind (its "kind" entry, "policy" when absent) -> (path, loaded dict) -> Exportable."""
+"""Checkpoint kind (its "kind" entry, "policy" when absent) -> (path, loaded dict) -> Exportable. A kind
+whose module has a loader of its own joins with one entry, e.g. the student's `"student": lambda path,
+state: exportable(load_student(path, "cpu"), state, "student")`."""
 
 
 def load_exportable(path: Path) -> Exportable:
@@ -126,6 +133,10 @@ def random_inputs(item: Exportable, n: int, generator: torch.Generator) -> dict[
 
 def describe(item: Exportable) -> tuple[ActorGraph, list[dict], list[dict]]:
   """The graph module and its inputs and outputs (name, shape with "N" for the batch, dtype)."""
+  lacks = [a for a in ("actor_groups", "deploy_state", "deploy_step") if not hasattr(item.model, a)]
+  if lacks:
+    raise ValueError(f"a {item.kind} model is exported through actor_groups, deploy_state and deploy_step: "
+                     f"{type(item.model).__name__} lacks {', '.join(lacks)}")
   model, groups = item.model, tuple(item.model.actor_groups)
   clash = [g for g in groups if g in RESERVED]
   if clash:
