@@ -18,7 +18,7 @@ from torch import nn
 from disagg.cli import main
 from disagg.envs.spec import EnvSpec, ObsSpec
 from disagg.rl import LearnerCfg, ModelCfg, Policy
-from disagg.rl.export import LOADERS, export, exportable
+from disagg.rl.export import LOADERS, export, exportable, zero_state
 
 SPEC = EnvSpec(obs=(ObsSpec("proprio", (5,), "float32"), ObsSpec("privileged", (4,), "float32"),
                     ObsSpec("depth", (1, 12, 16), "uint16"), ObsSpec("stereo", (2, 3, 12, 16), "uint8")),
@@ -60,7 +60,7 @@ def starts_at(t: int) -> torch.Tensor:
 @torch.no_grad()
 def reference(policy: Policy, obs: list[dict], starts=starts_at) -> list[dict[str, torch.Tensor]]:
   """PyTorch's deploy_step over the rollout, episode starts through its `starts` argument."""
-  state, out = policy.deploy_state(ENVS, "cpu"), []
+  state, out = zero_state(policy, ENVS), []
   for t, o in enumerate(obs):
     action, state, extras = policy.deploy_step(o, state, starts(t))
     out.append({"action": action, **extras} | ({"h_out": state[0], "c_out": state[1]} if state[0].numel() else {}))
@@ -105,14 +105,15 @@ def max_diff(got: list[dict], want: list[dict]) -> dict[str, float]:
 
 
 class Student(nn.Module):
-  """Stands for the stereo student: the same three members, and extra predictions beside the action."""
+  """Stands for the stereo student: an actor alone with
+  `initial_state`, and extra predictions beside the action."""
 
   def __init__(self, policy: Policy) -> None:
     super().__init__()
     self.policy, self.actor_groups = policy, policy.actor_groups
     self.object_head = nn.Linear(policy.actor_core.out_dim, 3)
 
-  def deploy_state(self, n: int, device):
+  def initial_state(self, n: int, device):  # an actor alone: its zero state is its initial state
     return self.policy.deploy_state(n, device)
 
   def deploy_step(self, obs, state, starts):

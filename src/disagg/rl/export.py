@@ -11,8 +11,9 @@ env's column of `h` and `c`, which is what the model does with `starts` (it mult
 not-starts), so the state stays the caller's alone and an MLP actor has the same inputs as a recurrent
 one minus h/c. The batch dimension N is dynamic.
 
-An exportable model has `actor_groups`, `deploy_state(n, device)` (its zero actor state) and
-`deploy_step(obs, state, starts) -> (action, state, extras)`; checkpoints name their kind ("policy" when
+An exportable model has `actor_groups`, `deploy_state(n, device)` (its zero actor state; or
+`initial_state`, in a model that is an actor alone) and `deploy_step(obs, state, starts) -> (action,
+state, extras)`; checkpoints name their kind ("policy" when
 they do not say) and `LOADERS` turns each kind into such a model.
 """
 
@@ -32,7 +33,7 @@ from torch import nn
 
 from disagg.envs.spec import EnvSpec
 from disagg.rl.learner import CHECKPOINT_VERSION
-from disagg.rl.models import ModelCfg, Policy
+from disagg.rl.models import ModelCfg, Policy, State
 
 FILES = {"onnx": "actor.onnx", "torchscript": "actor.pt"}
 """Format -> the model file written into the export folder."""
@@ -74,7 +75,8 @@ def _policy(path: Path, state: dict) -> Exportable:
 
 def exportable(model: nn.Module, state: dict, kind: str) -> Exportable:
   """A loaded model with what its checkpoint says about its env: the spec and the training's action clip."""
-  clip = float(state.get("config", {}).get("ppo", {}).get("clip_actions", 0.0))
+  config = state.get("config", {})
+  clip = float(config.get("ppo", {}).get("clip_actions", config.get("clip_actions", 0.0)))  # train's, distill's
   return Exportable(model, EnvSpec.from_dict(state["spec"]), kind, clip, state.get("iteration"))
 
 
@@ -100,6 +102,12 @@ def load_exportable(path: Path) -> Exportable:
   if kind not in LOADERS:
     raise ValueError(f"--checkpoint {path}: kind {kind!r} cannot be exported (known: {', '.join(LOADERS)})")
   return LOADERS[kind](path, state)
+
+
+def zero_state(model: nn.Module, n: int) -> State:
+  """The actor's zero state of n envs on the CPU: `deploy_state` (a Policy's actor), or `initial_state` of
+  a model that is an actor alone (the student's)."""
+  return model.deploy_state(n, "cpu") if hasattr(model, "deploy_state") else model.initial_state(n, "cpu")
 
 
 class ActorGraph(nn.Module):
@@ -133,7 +141,8 @@ def random_inputs(item: Exportable, n: int, generator: torch.Generator) -> dict[
 
 def describe(item: Exportable) -> tuple[ActorGraph, list[dict], list[dict]]:
   """The graph module and its inputs and outputs (name, shape with "N" for the batch, dtype)."""
-  lacks = [a for a in ("actor_groups", "deploy_state", "deploy_step") if not hasattr(item.model, a)]
+  lacks = [a for a in ("actor_groups", "deploy_step") if not hasattr(item.model, a)]
+  lacks += [] if hasattr(item.model, "deploy_state") or hasattr(item.model, "initial_state") else ["deploy_state"]
   if lacks:
     raise ValueError(f"a {item.kind} model is exported through actor_groups, deploy_state and deploy_step: "
                      f"{type(item.model).__name__} lacks {', '.join(lacks)}")
@@ -141,11 +150,11 @@ def describe(item: Exportable) -> tuple[ActorGraph, list[dict], list[dict]]:
   clash = [g for g in groups if g in RESERVED]
   if clash:
     raise ValueError(f"observation group {clash[0]}: the name is one of the graph's own ({', '.join(RESERVED)})")
-  h, _ = model.deploy_state(1, "cpu")
+  h, _ = zero_state(model, 1)
   recurrent = h.numel() > 0
   with torch.no_grad():
     action, _, extras = model.deploy_step(random_inputs(item, 1, torch.Generator().manual_seed(0)),
-                                          model.deploy_state(1, "cpu"), torch.ones(1, dtype=torch.bool))
+                                          zero_state(model, 1), torch.ones(1, dtype=torch.bool))
   inputs = [{"name": g, "shape": ["N", *item.spec.group(g).shape], "dtype": item.spec.group(g).dtype} for g in groups]
   state = [{"name": name, "shape": [h.shape[0], "N", h.shape[2]], "dtype": "float32"} for name in STATE_NAMES]
   outputs = [{"name": k, "shape": ["N", *x.shape[1:]], "dtype": str(x.dtype).removeprefix("torch.")}
@@ -188,7 +197,7 @@ def check(item: Exportable, file: Path, fmt: str, outputs: list[dict], steps: in
   the state, env 0 starting a new episode halfway (the caller zeroing its h/c)."""
   run = runner(file, fmt, [o["name"] for o in outputs])
   generator = torch.Generator().manual_seed(1)
-  state = item.model.deploy_state(n, "cpu")
+  state = zero_state(item.model, n)
   starts = torch.ones(n, dtype=torch.bool)
   worst = {o["name"]: 0.0 for o in outputs}
   with torch.no_grad():
@@ -238,7 +247,7 @@ def export(checkpoint: Path, fmt: str, out: Path, opset: int = 18, check_steps: 
   graph, inputs, outputs = describe(item)
   example = tuple(random_inputs(item, 2, torch.Generator().manual_seed(0)).values())
   if graph.recurrent:
-    example += tuple(item.model.deploy_state(2, "cpu"))
+    example += tuple(zero_state(item.model, 2))
   with tempfile.TemporaryDirectory(prefix="disagg-export-") as tmp:
     file = Path(tmp) / FILES[fmt]
     with torch.no_grad(), warnings.catch_warnings():

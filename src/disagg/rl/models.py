@@ -232,6 +232,11 @@ class Policy(nn.Module):
   def initial_state(self, n: int, device) -> dict[str, State]:
     return {"actor": self.actor_core.initial_state(n, device), "critic": self.critic_core.initial_state(n, device)}
 
+  def deploy_state(self, n: int, device) -> State:
+    """The actor's zero state for n envs ([layers, n, hidden] each; empty for an MLP actor): what
+    `deploy_step` starts an episode from."""
+    return self.actor_core.initial_state(n, device)
+
   def update_normalizers(self, obs: dict[str, torch.Tensor], reduce=None) -> None:
     for g, norm in self.norms.items():
       norm.update(obs[g], reduce)
@@ -270,19 +275,13 @@ class Policy(nn.Module):
     c = self.critic_core.sequence(critic_x, state.get("critic", _NO_STATE), starts)
     return self.mu(self.actor_mlp(a)), self.value(self.critic_mlp(c)).squeeze(-1)
 
-  def deploy_state(self, n: int, device) -> State:
-    """The actor's zero state for n envs ([layers, n, hidden] each; empty for an MLP actor): what
-    `deploy_step` starts an episode from."""
-    return self.actor_core.initial_state(n, device)
-
-  def deploy_step(self, obs: dict[str, torch.Tensor], state: State,
-                  starts: torch.Tensor) -> tuple[torch.Tensor, State, dict[str, torch.Tensor]]:
-    """Deployment step of the actor alone (what `disagg export` writes): actor observation groups [N, ...]
-    in env dtype, actor state, starts [N] bool -> action mean [N, A], new actor state, extras ({}: a policy
-    predicts nothing besides its action). The critic is never run."""
-    a, actor_state = self.actor_core(self.actor_features(obs), state, starts)
-    return self.mu(self.actor_mlp(a)), actor_state, {}
-
   def act(self, obs: dict[str, torch.Tensor], state: dict[str, State], starts: torch.Tensor):
     """Rollout step: -> mean [N, A], normalized value [N], new state."""
     return self.step(self.actor_features(obs), self.critic_features(obs), state, starts)
+
+  def deploy_step(self, obs: dict[str, torch.Tensor], state: State,
+                  starts: torch.Tensor) -> tuple[torch.Tensor, State, dict[str, torch.Tensor]]:
+    """The actor alone, as deployed (and as a distillation teacher labels): `actor_groups` of obs [N, ...],
+    the actor's LSTM state, starts [N] bool -> action mean [N, A], the new actor state, extra outputs ({})."""
+    out, new_state = self.actor_core(self.actor_features(obs), state, starts)
+    return self.mu(self.actor_mlp(out)), new_state, {}
