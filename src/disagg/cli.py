@@ -75,6 +75,7 @@ def export(cfg: ExportCfg, argv: list[str]) -> int:
   from disagg.rl.export import export as run_export
 
   info = run_export(cfg.checkpoint, cfg.format, cfg.out, cfg.opset, cfg.check_steps)
+
   def shapes(specs: list[dict]) -> str:
     return ", ".join(f"{s['name']} [{', '.join(map(str, s['shape']))}] {s['dtype']}" for s in specs)
 

@@ -177,7 +177,8 @@ def _write_onnx(graph: ActorGraph, example: tuple, inputs: list[dict], outputs: 
 
 
 def _write_torchscript(graph: ActorGraph, example: tuple, file: Path) -> None:
-  torch.jit.save(torch.jit.trace(graph, example), str(file))
+  # Frozen: the used weights become constants and the rest (a policy's critic) is left out of the file.
+  torch.jit.save(torch.jit.freeze(torch.jit.trace(graph, example).eval()), str(file))
 
 
 def runner(file: Path, fmt: str, outputs: list[str]):
