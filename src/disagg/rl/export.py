@@ -13,8 +13,8 @@ one minus h/c. The batch dimension N is dynamic.
 
 An exportable model has `actor_groups`, `deploy_state(n, device)` (its zero actor state; or
 `initial_state`, in a model that is an actor alone) and `deploy_step(obs, state, starts) -> (action,
-state, extras)`; checkpoints name their kind ("policy" when
-they do not say) and `LOADERS` turns each kind into such a model.
+state, extras)`; a checkpoint names its kind ("policy" when it does not say) and `LOADERS` turns each
+kind into such a model.
 """
 
 from __future__ import annotations
@@ -37,6 +37,8 @@ from disagg.rl.models import ModelCfg, Policy, State
 
 FILES = {"onnx": "actor.onnx", "torchscript": "actor.pt"}
 """Format -> the model file written into the export folder."""
+CHECK_TOLERANCE = 1e-4
+"""Largest |exported - PyTorch| in any output the check lets through."""
 STATE_NAMES = ("h", "c")
 RESERVED = ("action", *STATE_NAMES, "h_out", "c_out")
 """Graph input / output names an observation group may not take."""
@@ -269,8 +271,12 @@ def export(checkpoint: Path, fmt: str, out: Path, opset: int = 18, check_steps: 
     if fmt == "onnx":
       info["opset"] = opset
     if check_steps:
-      info["check"] = {"steps": check_steps, "envs": 3,
-                       "max_abs_diff": check(item, file, fmt, outputs, check_steps)}
+      worst = check(item, file, fmt, outputs, check_steps)
+      bad = {k: v for k, v in worst.items() if not v <= CHECK_TOLERANCE}
+      if bad:
+        raise ValueError(f"--check-steps {check_steps}: the exported {fmt} file differs from PyTorch by more than "
+                         f"{CHECK_TOLERANCE:g} ({', '.join(f'{k} {v:.1e}' for k, v in bad.items())}); nothing written")
+      info["check"] = {"steps": check_steps, "envs": 3, "max_abs_diff": worst}
     (Path(tmp) / "export.json").write_text(json.dumps(info, indent=2) + "\n")
     out.mkdir(parents=True, exist_ok=True)
     for name in (FILES[fmt], "export.json"):
