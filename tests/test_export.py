@@ -8,7 +8,7 @@ from __future__ import annotations
 import copy
 import json
 import pickle
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -36,6 +36,9 @@ def make_checkpoint(path, actor_rnn_hidden: int) -> Policy:
   cfg = ModelCfg(conv_channels=(4, 8), embedding_dim=8, actor_rnn_hidden=actor_rnn_hidden, actor_rnn_layers=2,
                  actor_mlp=(16,), critic_rnn_hidden=16, critic_mlp=(16,))
   policy = Policy(SPEC, cfg, ACTOR, CRITIC)
+  with torch.no_grad():  # embeddings as large as the vectors' (at init they are ~10x smaller): images count
+    for encoder in policy.encoders.values():
+      encoder.head.weight.mul_(10.0)
   g = torch.Generator().manual_seed(1)
   policy.update_normalizers({"proprio": torch.randn(256, 5, generator=g) * 4 + 3,
                              "privileged": torch.randn(256, 4, generator=g) - 2})
@@ -140,8 +143,9 @@ def exports(tmp_path_factory):
   return root, models
 
 
-def test_the_checkpoints_normalizers_and_episode_starts_matter(tmp_path):
-  """Without this the equivalence below could pass on a graph that drops the normalization or the starts."""
+def test_the_checkpoints_normalizers_depth_conversion_and_episode_starts_matter(tmp_path):
+  """Without this the equivalence below could pass on a graph that drops the normalization, converts depth
+  otherwise or ignores the starts."""
   policy = make_checkpoint(tmp_path / "lstm.pt", 16)
   norm = policy.norms["proprio"]
   assert float(norm.mean.abs().min()) > 1.0 and float(norm.std.min()) > 2.0
@@ -150,6 +154,12 @@ def test_the_checkpoints_normalizers_and_episode_starts_matter(tmp_path):
   identity.norms["proprio"].mean.zero_()
   identity.norms["proprio"].var.fill_(1.0)
   assert float((reference(identity, obs[:1])[0]["action"] - reference(policy, obs[:1])[0]["action"]).abs().max()) > 1e-2
+  # The images and the depth conversion's constants reach the action (a graph that got them wrong would show).
+  shifted = copy.deepcopy(policy)
+  shifted.encoders["depth"].cfg = replace(shifted.encoders["depth"].cfg, depth_near_mm=0.0)
+  assert float((reference(shifted, obs[:1])[0]["action"] - reference(policy, obs[:1])[0]["action"]).abs().max()) > 1e-3
+  dark = [o | {"stereo": torch.zeros_like(o["stereo"])} for o in obs[:1]]
+  assert float((reference(policy, dark)[0]["action"] - reference(policy, obs[:1])[0]["action"]).abs().max()) > 1e-2
   # No start at step 7: env 0 goes on with its state, and its later actions differ.
   carried = reference(policy, obs, starts=lambda t: starts_at(t) if t != 7 else torch.zeros(ENVS, dtype=torch.bool))
   assert float((carried[10]["action"][0] - reference(policy, obs)[10]["action"][0]).abs().max()) > 1e-3
