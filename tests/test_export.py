@@ -8,7 +8,10 @@ from __future__ import annotations
 import copy
 import json
 import pickle
+import subprocess
+import sys
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -254,3 +257,13 @@ def test_an_export_that_fails_its_check_is_not_written(exports, tmp_path, monkey
   with pytest.raises(ValueError, match=r"differs from PyTorch by more than 0.0001 \(action 3.0e-03\); nothing written"):
     export(root / "mlp.pt", "torchscript", tmp_path / "out")
   assert not (tmp_path / "out").exists()
+
+
+def test_the_deploy_example_runs_an_exported_file(exports):
+  root, _ = exports
+  example = Path(__file__).resolve().parents[1] / "examples" / "deploy_onnx.py"
+  done = subprocess.run([sys.executable, str(example), str(root / "student_onnx"), "--steps", "3", "--envs", "2",
+                         "--episode-length", "2"], capture_output=True, text=True, timeout=120)
+  assert done.returncode == 0, done.stderr
+  lines = done.stdout.splitlines()
+  assert len(lines) == 3 and all("action" in line and "object_pos" in line for line in lines)
