@@ -273,3 +273,10 @@ class Policy(nn.Module):
   def act(self, obs: dict[str, torch.Tensor], state: dict[str, State], starts: torch.Tensor):
     """Rollout step: -> mean [N, A], normalized value [N], new state."""
     return self.step(self.actor_features(obs), self.critic_features(obs), state, starts)
+
+  def deploy_step(self, obs: dict[str, torch.Tensor], state: State,
+                  starts: torch.Tensor) -> tuple[torch.Tensor, State, dict[str, torch.Tensor]]:
+    """The actor alone, as deployed (and as a distillation teacher labels): `actor_groups` of obs [N, ...],
+    the actor's LSTM state, starts [N] bool -> action mean [N, A], the new actor state, extra outputs ({})."""
+    out, new_state = self.actor_core(self.actor_features(obs), state, starts)
+    return self.mu(self.actor_mlp(out)), new_state, {}
