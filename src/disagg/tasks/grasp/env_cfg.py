@@ -33,6 +33,8 @@ from disagg.tasks.grasp.randomization import RandomizationCfg, RandRanges, nomin
 from disagg.tasks.grasp.robot import FINGERTIP_BODIES, RobotCfg, kuka_allegro_cfg
 
 TaskKind = Literal["state", "depth", "stereo_rgb"]
+EXTRA_OBS = ("depth", "object", "object_pos")
+"""Observation groups a task may emit beyond its kind's own (`GraspTaskCfg.extra_obs`)."""
 SCENE_ENTITY = "table"
 """Entity holding the floor, the table and the cameras."""
 FINGERTIP_SENSOR = "fingertip_contact"
@@ -118,6 +120,10 @@ class GraspTaskCfg:
   randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
   joint_action: JointActionCfg = field(default_factory=JointActionCfg)
   palm_action: PalmActionCfg = field(default_factory=PalmActionCfg)
+  extra_obs: tuple[str, ...] = ()
+  """Observation groups beyond the kind's own, so that one env renders what a distillation's teacher and
+  student each see: 'depth' (the depth camera), 'object' (the state teacher's noisy object view),
+  'object_pos' (the exact object position [3], the student's auxiliary target)."""
   viewer_camera: bool = False
   """Add an RGB camera that no policy observes, for videos of tasks without cameras."""
   nconmax: int = 64
@@ -130,6 +136,20 @@ class GraspTaskCfg:
       raise ValueError(f"--decimation {self.decimation}: must be >= 1")
     if self.physics_dt <= 0:
       raise ValueError(f"--physics-dt {self.physics_dt}: must be > 0")
+    for name in self.extra_obs:
+      if name not in EXTRA_OBS:
+        raise ValueError(f"--env.extra-obs {name}: must be among {', '.join(EXTRA_OBS)}")
+
+  def emits(self, group: str) -> bool:
+    """Whether the env has observation group `group` among those `extra_obs` may add."""
+    own = {"state": "object", "depth": "depth"}.get(self.kind)
+    return group == own or group in self.extra_obs
+
+  @property
+  def camera_kinds(self) -> tuple[str, ...]:
+    """The camera sets the env renders: its kind's, and the depth camera when another kind adds depth."""
+    kinds = () if self.kind == "state" else (self.kind,)
+    return kinds + (("depth",) if self.kind != "depth" and "depth" in self.extra_obs else ())
 
 
 def scene_spec(task: GraspTaskCfg) -> mujoco.MjSpec:
@@ -143,8 +163,8 @@ def scene_spec(task: GraspTaskCfg) -> mujoco.MjSpec:
   half = (t.size[0] / 2, t.size[1] / 2, t.top / 2)
   spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
                           pos=(t.center[0], t.center[1], t.top / 2), rgba=(0.55, 0.45, 0.35, 1.0))
-  if task.kind != "state":
-    add_cameras(spec, task.camera, task.kind)
+  for kind in task.camera_kinds:
+    add_cameras(spec, task.camera, kind)
   if task.viewer_camera:
     add_cameras(spec, task.camera, "viewer")
   return spec
@@ -187,19 +207,22 @@ def _observations(task: GraspTaskCfg, sizes: tuple[float, ...], env_offset: int,
     "proprio": ObservationGroupCfg(proprio, enable_corruption=noise),
     "privileged": ObservationGroupCfg(privileged, enable_corruption=False),
   }
-  if task.kind == "state":  # DextrAH's teacher: what a vision policy would have to infer from its images
+  if task.emits("object"):  # DextrAH's teacher: what a vision policy would have to infer from its images
     pose = ObservationTermCfg(func=mdp.noisy_object_pose, params=_object_pose_noise(ranges))
     groups["object"] = ObservationGroupCfg({
       "pose": pose,
       "onehot": ObservationTermCfg(func=mdp.object_onehot, params=identity),
       "scale": ObservationTermCfg(func=mdp.object_scale, params=scale),
     }, enable_corruption=False)
+  if task.emits("object_pos"):  # a student's auxiliary target, never a policy's input
+    groups["object_pos"] = ObservationGroupCfg({"pos": ObservationTermCfg(func=mdp.object_pos)},
+                                               enable_corruption=False)
   cam = task.camera
-  if task.kind == "depth":
+  if task.emits("depth"):
     term = ObservationTermCfg(func=mdp.depth_mm, params={"sensor_name": DEPTH_CAMERA, "near": cam.near,
                                                          "far": cam.far, "noise": cam.noise})
     groups["depth"] = ObservationGroupCfg({"depth": term}, concatenate_terms=False, nan_policy="disabled")
-  elif task.kind == "stereo_rgb":
+  if task.kind == "stereo_rgb":
     term = ObservationTermCfg(func=mdp.stereo_rgb, params={"sensor_names": STEREO_CAMERAS})
     groups["stereo_rgb"] = ObservationGroupCfg({"stereo_rgb": term}, concatenate_terms=False,
                                                nan_policy="disabled")
@@ -229,8 +252,8 @@ def _events(task: GraspTaskCfg, ranges: RandRanges, randomize: bool) -> dict[str
   """The task's event terms at `ranges` (camera jitter only when `randomize`)."""
   t = task.table
   spawn = (t.center[0], t.center[1], t.top + t.drop_height)
-  camera_names = () if task.kind == "state" else tuple(
-    (DEPTH_CAMERA,) if task.kind == "depth" else STEREO_CAMERAS)
+  camera_names = tuple(name for kind in task.camera_kinds
+                       for name in ((DEPTH_CAMERA,) if kind == "depth" else STEREO_CAMERAS))
   jitter = (task.camera.pos_jitter, math.radians(task.camera.rot_jitter_deg)) if randomize else (0.0, 0.0)
   return randomization_events(ranges, task.randomization, spawn, jitter, camera_names, SCENE_ENTITY)
 
@@ -250,7 +273,7 @@ def apply_adr(env, task: GraspTaskCfg, alpha: float) -> RandRanges:
   obs = env.observation_manager
   obs.get_term_cfg("proprio", "joint_pos").noise = _uniform(r.joint_pos_noise)
   obs.get_term_cfg("proprio", "joint_vel").noise = _uniform(r.joint_vel_noise)
-  if task.kind == "state":
+  if task.emits("object"):
     obs.get_term_cfg("object", "pose").params.update(_object_pose_noise(r))
   lift_weight, goal_scale = _annealed(task.rewards, alpha)
   env.reward_manager.get_term_cfg("lift").weight = task.rewards.scale * lift_weight
@@ -276,8 +299,8 @@ def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False, env_offs
     primary=ContactMatch(mode="body", pattern=FINGERTIP_BODIES, entity="robot"),
     fields=("found", "force"), reduce="netforce")
   sensors = (fingertips,)
-  if task.kind != "state":
-    sensors += camera_sensor_cfgs(task.camera, task.kind, SCENE_ENTITY)
+  for kind in task.camera_kinds:
+    sensors += camera_sensor_cfgs(task.camera, kind, SCENE_ENTITY)
   if task.viewer_camera:
     sensors += camera_sensor_cfgs(task.camera, "viewer", SCENE_ENTITY)
   action = (joint_action_term(task.joint_action) if task.action == "joint"
