@@ -162,7 +162,53 @@ class PixelReachEnvs(_ToyEnvs):
     return -(actions - self.target).norm(dim=-1)
 
 
-TOY_TASKS = {"Disagg-Toy-Memory": MemoryEnvs, "Disagg-Toy-PixelReach": PixelReachEnvs}
+class PixelReachDistillEnvs(PixelReachEnvs):
+  """PixelReach for distillation: the target (x, y) at a depth z drawn per episode, seen three ways at once:
+  as a vector (`object`, a state teacher's input), in the depth image (`depth`, a depth teacher's) and as
+  a stereo RGB pair (`stereo_rgb`, the student's: a bright blob on grey, shifted by a disparity that falls
+  with z); `object_pos` [3] = (x, y, z in m) is the student's auxiliary target."""
+
+  STATE = (*PixelReachEnvs.STATE, "depth_m")
+  DEPTH_RANGE = (0.5, 0.9)
+  """Target depths drawn per episode [m]."""
+  DISPARITY = 0.15
+  """Half the stereo disparity at the nearest depth, in image widths of [-1, 1] (it scales as 1 / z)."""
+
+  def __init__(self, num_envs: int, device: str = "cpu", seed: int = 0, cfg: ToyCfg | None = None) -> None:
+    self.depth_m = torch.zeros(num_envs, device=device)
+    super().__init__(num_envs, device, seed, cfg)
+    s = self.cfg.pixel_size
+    self.spec = EnvSpec(obs=(*self.spec.obs, ObsSpec("object", (2,), "float32"),
+                             ObsSpec("stereo_rgb", (2, 3, s, s), "uint8"), ObsSpec("object_pos", (3,), "float32")),
+                        action_dim=2, num_envs=num_envs, episode_length=self.cfg.pixel_episode_length)
+
+  def _new_episodes(self, mask):
+    super()._new_episodes(mask)
+    lo, hi = self.DEPTH_RANGE
+    fresh = lo + torch.rand(self.num_envs, generator=self.generator, device=self.device) * (hi - lo)
+    self.depth_m.copy_(torch.where(mask, fresh, self.depth_m))
+
+  def _blob(self, shift: torch.Tensor) -> torch.Tensor:
+    """[N, S, S] bool: the target's disc, moved right by `shift` [N]."""
+    dx = self.grid_x - (self.target[:, 0] + shift)[:, None, None]
+    dist = torch.hypot(dx, self.grid_y - self.target[:, 1, None, None])
+    return dist < 2.5 / self.cfg.pixel_size
+
+  def _observe(self):
+    obs = super()._observe()
+    depth_mm = (self.depth_m * 1000).round().to(torch.uint16)[:, None, None, None]
+    obs["depth"] = torch.where(obs["depth"] == self.cfg.near_mm, depth_mm, obs["depth"])
+    disparity = self.DISPARITY * self.DEPTH_RANGE[0] / self.depth_m  # [N]
+    views = torch.stack([self._blob(disparity), self._blob(-disparity)], dim=1)  # [N, 2, S, S] left, right
+    rgb = torch.where(views, 230, 60).to(torch.uint8)
+    obs["stereo_rgb"] = rgb.unsqueeze(2).expand(-1, -1, 3, -1, -1).contiguous()  # [N, 2, 3, S, S] uint8
+    obs["object"] = self.target.clone()
+    obs["object_pos"] = torch.cat([self.target, self.depth_m.unsqueeze(-1)], dim=-1)
+    return obs
+
+
+TOY_TASKS = {"Disagg-Toy-Memory": MemoryEnvs, "Disagg-Toy-PixelReach": PixelReachEnvs,
+             "Disagg-Toy-PixelReachDistill": PixelReachDistillEnvs}
 """Toy task name -> env-group class."""
 
 TOY_MODEL: dict[str, object] = {"conv_channels": (8, 16), "actor_rnn_hidden": 64, "actor_rnn_layers": 1,
