@@ -1,0 +1,323 @@
+"""On-policy distillation (DAgger, as DextrAH-RGB): a frozen teacher labels every step of envs the student
+mostly drives; the student learns to match the teacher's action distribution and to predict the object.
+
+Per step, in the same envs: the teacher reads its groups (depth, or the state teacher's vectors) and gives
+its action mean and log-std; the student reads its own (the stereo pair, proprio) and acts. Which of the
+two drives an episode is drawn when it begins: the teacher with probability p, 1 during
+`warmup_iterations`, then decaying linearly to `teacher_floor` over `mix_iterations`. Only the labels (floats)
+go into the buffer, beside the student's uint8 observations. After H steps, epochs of mini-batches of
+whole env histories are replayed with the student's LSTM from the stored states and
+
+  L = mean_t,a (mu_s - mu_t)^2 + c_std mean_a (log sigma_s - log sigma_t)^2 + c_aux mean_t ||p_hat - p_obj||
+
+(the object position p_obj from the env's privileged `object_pos` group, p_hat the auxiliary head's).
+The env group interface is the learner's (`EnvGroup`: local, remote sims, data-parallel learners).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from disagg.envs.spec import EnvGroup
+from disagg.rl.learner import _on, _rng_state, _set_rng_state, atomic_save
+from disagg.rl.rollout_stats import RolloutStats
+from disagg.rl.student import STUDENT_KIND, Student, StudentCfg, default_student_groups
+from disagg.rl.distill_storage import DistillStorage
+from disagg.rl.teacher import Teacher, check_teacher_fits
+
+CHECKPOINT_VERSION = 1
+TEACHER, STUDENT = 1, 0
+"""Driver codes in the per-driver statistics."""
+
+
+@dataclass
+class DistillerCfg:
+  """What the student learns from and how."""
+
+  student: StudentCfg = field(default_factory=StudentCfg)
+  horizon: int = 16
+  """Steps per env per iteration."""
+  seq_len: int = 16
+  """Truncated-BPTT sequence length (a divisor of the horizon)."""
+  epochs: int = 1
+  """Passes over the rollout per iteration."""
+  num_minibatches: int = 4
+  """Mini-batches per epoch, split by env."""
+  learning_rate: float = 1e-4
+  """Adam learning rate (DextrAH's)."""
+  max_grad_norm: float = 1.0
+  """Gradient-norm clip."""
+  aux_coef: float = 10.0
+  """Weight of the object-position loss (DextrAH-RGB: 10)."""
+  log_std_coef: float = 1.0
+  """Weight of the log-std matching term (0: match the means only)."""
+  precision_weighted: bool = False
+  """Weight each action dimension's squared mean error by the teacher's precision 1 / sigma^2 (DextrAH)."""
+  warmup_iterations: int = 0
+  """Iterations in which the teacher drives every episode that begins."""
+  mix_iterations: int = 0
+  """Then iterations over which the teacher's probability of driving an episode falls linearly to
+  `teacher_floor` (0 and no warm-up: the student drives from the start, as DextrAH-RGB's runs)."""
+  teacher_floor: float = 0.0
+  """The teacher's probability of driving an episode after the schedule (> 0 keeps a teacher success rate
+  on the same envs in the logs)."""
+  sample_actions: bool = True
+  """Act with a sample of the driver's Gaussian (DextrAH), not its mean."""
+  clip_actions: float = 1.0
+  """Actions sent to the envs are clipped to +- this (0: no clip)."""
+  teacher_adr: bool = True
+  """Randomize at the teacher checkpoint's ADR level (tasks with ranges; else their initial ranges)."""
+  save_interval: int = 20
+  """Iterations between checkpoints (one is also written at the end and on Ctrl-C)."""
+
+  def __post_init__(self) -> None:
+    for name in ("epochs", "num_minibatches", "save_interval"):
+      if getattr(self, name) < 1:
+        raise ValueError(f"--distill.{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
+    for name in ("warmup_iterations", "mix_iterations", "aux_coef", "log_std_coef"):
+      if getattr(self, name) < 0:
+        raise ValueError(f"--distill.{name.replace('_', '-')} {getattr(self, name)}: must be >= 0")
+    if not 0.0 <= self.teacher_floor <= 1.0:
+      raise ValueError(f"--distill.teacher-floor {self.teacher_floor}: must lie in [0, 1]")
+
+  def teacher_prob(self, iteration: int) -> float:
+    """Probability that the teacher drives an episode beginning in `iteration` (0-based)."""
+    if iteration < self.warmup_iterations:
+      return 1.0
+    into = iteration - self.warmup_iterations
+    return self.teacher_floor + (1.0 - self.teacher_floor) * max(0.0, 1.0 - (into + 1) / (self.mix_iterations + 1))
+
+
+class Distiller:
+  """Owns the student, its optimizer and buffer, and the frozen teacher; drives an env group."""
+
+  def __init__(self, envs, cfg: DistillerCfg, teacher: Teacher, device, task: str, seed: int = 0,
+               collective=None, env_offset: int = 0, total_envs: int | None = None) -> None:
+    if not isinstance(envs, EnvGroup):
+      raise TypeError(f"{type(envs).__name__} is not an env group: subclass disagg.envs.spec.EnvGroup")
+    if envs.phases != 1:
+      raise ValueError(f"--pipeline {envs.phases}: distillation steps its envs in one part (--pipeline 1)")
+    spec = envs.spec
+    check_teacher_fits(teacher, spec, task)
+    groups = cfg.student.actor_groups or default_student_groups(spec)
+    aux = cfg.student.aux_group
+    for name, what in [(g, "--distill.student.actor-groups") for g in groups] + [(aux, "--distill.student.aux-group")]:
+      if name not in spec.names:
+        raise ValueError(f"{what} {name}: --task {task} emits no such group (it has {', '.join(spec.names)})")
+    if spec.group(aux).is_image or len(spec.group(aux).shape) != 1:
+      raise ValueError(f"--distill.student.aux-group {aux}: must be a vector group, not {spec.group(aux).shape}")
+    size = cfg.student.image_size
+    for g in (g for g in groups if spec.group(g).is_image and size is not None):
+      height, width = spec.group(g).shape[-2:]
+      if size != f"{width}x{height}":
+        raise ValueError(f"--distill.student.image-size {size}: the cameras render {width}x{height} (group {g} "
+                         f"{spec.group(g).shape})")
+    if not 1 <= cfg.num_minibatches <= spec.num_envs:
+      raise ValueError(f"--distill.num-minibatches {cfg.num_minibatches}: must lie in [1, num_envs={spec.num_envs}]")
+    self.envs, self.cfg, self.device, self.task = envs, cfg, torch.device(device), task
+    self.teacher, self.collective = teacher, collective
+    self.env_offset, self.total_envs = env_offset, total_envs or spec.num_envs
+    torch.manual_seed(seed)
+    self.student = Student(spec, cfg.student, tuple(groups), spec.group(aux).shape[0]).to(self.device)
+    self.teacher_policy = teacher.policy.to(self.device)
+    self.optimizer = torch.optim.Adam(self.student.parameters(), lr=cfg.learning_rate)
+    core = self.student.core
+    labels = {"teacher_mean": spec.action_dim, "teacher_log_std": spec.action_dim, "object_pos": spec.group(aux).shape[0]}
+    self.storage = DistillStorage(spec, self.student.actor_groups, labels, cfg.horizon, cfg.seq_len,
+                                  (core.layers, core.hidden) if core.lstm is not None else (0, 0), self.device,
+                                  blocks=envs.blocks)
+    self.generator = torch.Generator(device=self.device).manual_seed(seed)
+    self.shuffle_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
+    self.stats = RolloutStats(spec.reward_terms, spec.num_objects, self.device)
+    # [driver, (episodes, return, held successes)], summed on the device and read once per iteration
+    self.driver_sums = torch.zeros(2, 3, dtype=torch.float64, device=self.device)
+    self.iteration = 0
+    self.reports_success = False  # whether the task reports success (known from its first step)
+    if cfg.teacher_adr and teacher.adr and teacher.adr.get("increments", 0) > 0:
+      envs.set_adr_level(teacher.adr["level"], teacher.adr["increments"])
+    reset_obs = envs.reset()
+    self.student.update_normalizers(reset_obs, self._reduce())
+    self.obs = reset_obs
+    n = spec.num_envs
+    self.state = self.student.initial_state(n, self.device)
+    self.teacher_state = self.teacher_policy.actor_core.initial_state(n, self.device)
+    self.starts = torch.ones(n, dtype=torch.bool, device=self.device)
+    self.driver = torch.zeros(n, dtype=torch.bool, device=self.device)  # [N] the teacher drives this episode
+
+  def _reduce(self):
+    return self.collective.sum if self.collective is not None else None
+
+  def _draw(self, *shape: int, uniform: bool = False) -> torch.Tensor:
+    """Random numbers for all learners' envs, sliced to this learner's (any split draws the same)."""
+    n = self.envs.spec.num_envs
+    draw = torch.rand if uniform else torch.randn
+    x = draw((self.total_envs, *shape), generator=self.generator, device=self.device)
+    return x[self.env_offset:self.env_offset + n]
+
+  @torch.no_grad()
+  def rollout(self) -> dict[str, float]:
+    """H steps: the teacher labels, the driver of each episode acts; labels and the student's inputs go
+    into the buffer. Returns the rollout's statistics."""
+    cfg, envs, storage = self.cfg, self.envs, self.storage
+    spec, aux = envs.spec, cfg.student.aux_group
+    prob = cfg.teacher_prob(self.iteration)
+    student_std = self.student.action_log_std().exp()
+    teacher_log_std = self.teacher_policy.action_log_std()
+    error_sum = torch.zeros((), dtype=torch.float64, device=self.device)
+    waited = 0.0
+    for t in range(cfg.horizon):
+      obs = self.obs
+      pick = self._draw(uniform=True)
+      noise = self._draw(spec.action_dim) if cfg.sample_actions else None
+      teacher_mean, teacher_state, _ = self.teacher_policy.deploy_step(obs, self.teacher_state, self.starts)
+      student_mean, state, extra = self.student.deploy_step(obs, self.state, self.starts)
+      target = obs[aux].reshape(spec.num_envs, -1).to(self.device, torch.float32)
+      error_sum += (extra[aux] - target).norm(dim=-1).sum()
+      storage.add(t, obs, self.state, self.starts, {"teacher_mean": teacher_mean, "object_pos": target,
+                                                    "teacher_log_std": teacher_log_std.expand_as(teacher_mean)})
+      self.driver = torch.where(self.starts, pick < prob, self.driver)
+      by_teacher = self.driver.unsqueeze(-1)
+      actions = torch.where(by_teacher, teacher_mean, student_mean)
+      if noise is not None:
+        actions = actions + noise * torch.where(by_teacher, teacher_log_std.exp(), student_std)
+      if cfg.clip_actions > 0:
+        actions = actions.clamp(-cfg.clip_actions, cfg.clip_actions)
+      start = time.perf_counter()
+      envs.send(actions)
+      batch = envs.receive()
+      waited += time.perf_counter() - start
+      done = batch.done.to(self.device)
+      self.stats.add(_on(batch, self.device), done)
+      self._add_driver_stats(batch, done)
+      self.obs, self.state, self.teacher_state, self.starts = batch.obs, state, teacher_state, done
+    stats = self.stats.read(self._reduce())
+    stats |= self._read_driver_stats()
+    count = torch.tensor(float(cfg.horizon * spec.num_envs), dtype=torch.float64, device=self.device)
+    if self.collective is not None:
+      error_sum, count = self.collective.sum(error_sum), self.collective.sum(count)
+    stats["distill/object_pos_error_cm"] = float(100.0 * error_sum / count)
+    stats["distill/teacher_prob"] = prob
+    stats["perf/receive_s"] = waited
+    return stats
+
+  def _add_driver_stats(self, batch, done: torch.Tensor) -> None:
+    self.reports_success = batch.success is not None
+    held = (done & batch.episode_success.to(self.device)).double()
+    ret = torch.where(done, batch.episode_return.to(self.device).double(), 0.0)
+    ended = torch.stack([done.double(), ret, held], dim=-1)  # [N, 3]
+    self.driver_sums.index_add_(0, self.driver.long(), ended)
+
+  def _read_driver_stats(self) -> dict[str, float]:
+    """Per driver: the mean return and held-success rate of the episodes it drove that ended."""
+    sums = self.driver_sums if self.collective is None else self.collective.sum(self.driver_sums)
+    rows = sums.tolist()
+    self.driver_sums.zero_()
+    out = {}
+    for name, code in (("student", STUDENT), ("teacher", TEACHER)):
+      episodes, ret, held = rows[code]
+      if episodes > 0:
+        out[f"distill/return_{name}"] = ret / episodes
+        if self.reports_success:
+          out[f"success/{name}"] = held / episodes
+        out[f"distill/episodes_{name}"] = episodes
+    return out
+
+  def update(self) -> dict[str, float]:
+    """Epochs of mini-batches: the student's replayed sequences against the stored labels."""
+    cfg, student = self.cfg, self.student
+    sums = torch.zeros(4, device=self.device)
+    count = 0
+    for _ in range(cfg.epochs):
+      for ids in self.storage.minibatch_envs(cfg.num_minibatches, self.shuffle_generator):
+        batch = self.storage.sequences(ids)
+        length, width = batch["starts"].shape
+        flat = {g: x.flatten(0, 1) for g, x in batch["obs"].items()}  # all L * B frames through the encoders
+        x = student.features(flat).view(length, width, -1)
+        mean, aux = student.sequence(x, batch["state"], batch["starts"])
+        labels = batch["labels"]
+        squared = (mean - labels["teacher_mean"]).square()
+        if cfg.precision_weighted:
+          squared = squared * (-2.0 * labels["teacher_log_std"]).exp()
+        mean_loss = squared.mean()
+        std_loss = (student.action_log_std() - labels["teacher_log_std"]).square().mean()
+        action_loss = mean_loss + cfg.log_std_coef * std_loss
+        aux_loss = (aux - labels["object_pos"]).norm(dim=-1).mean()
+        loss = action_loss + cfg.aux_coef * aux_loss
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.collective is not None:
+          self.collective.average_gradients(student.parameters())
+        nn.utils.clip_grad_norm_(student.parameters(), cfg.max_grad_norm)
+        self.optimizer.step()
+        sums += torch.stack([action_loss.detach(), aux_loss.detach(), mean_loss.detach(), std_loss.detach()])
+        count += 1
+    action, aux, mean, std = (sums / count).tolist()
+    return {"distill/action_loss": action, "distill/aux_loss": aux, "distill/mean_mse": mean,
+            "distill/log_std_mse": std, "learning_rate": self.optimizer.param_groups[0]["lr"]}
+
+  def iterate(self) -> dict[str, float]:
+    """One rollout and one update; returns every logged scalar."""
+    start = time.perf_counter()
+    stats = self.rollout()
+    collect = time.perf_counter() - start
+    self.student.update_normalizers(self.storage.obs, self._reduce())
+    stats |= self.update()
+    self.iteration += 1
+    elapsed = time.perf_counter() - start
+    steps = self.cfg.horizon * self.envs.spec.num_envs
+    stats |= {"perf/env_steps": float(self.iteration * self.cfg.horizon * self.total_envs),
+              "perf/env_steps_per_s": steps / elapsed, "perf/collect_s": collect, "perf/update_s": elapsed - collect,
+              "perf/storage_bytes": float(self.storage.nbytes()), "perf/learner_memory_bytes": float(self.memory_bytes())}
+    return stats
+
+  def memory_bytes(self) -> int:
+    """Peak device memory on a GPU; on CPU the buffer."""
+    if self.device.type == "cuda":
+      return torch.cuda.max_memory_allocated(self.device)
+    return self.storage.nbytes()
+
+  # Checkpoints: a student checkpoint (`load_student` rebuilds its network from it alone).
+
+  def state_dict(self) -> dict:
+    env_state = self.envs.state_dict() if hasattr(self.envs, "state_dict") else None
+    return {"kind": STUDENT_KIND, "version": CHECKPOINT_VERSION, "iteration": self.iteration, "task": self.task,
+            "student": self.student.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "rng": _rng_state(self.generator), "shuffle_rng": self.shuffle_generator.get_state(),
+            "carry": {"obs": {g: x.clone() for g, x in self.obs.items()},
+                      "state": tuple(x.clone() for x in self.state),
+                      "teacher_state": tuple(x.clone() for x in self.teacher_state),
+                      "starts": self.starts.clone(), "driver": self.driver.clone()},
+            "env": env_state, "spec": self.envs.spec.to_dict(), "groups": {"actor": self.student.actor_groups},
+            "config": asdict(self.cfg),
+            "teacher": {"path": str(self.teacher.path), "task": self.teacher.task, "groups": self.teacher.groups}}
+
+  def save(self, path: Path) -> None:
+    atomic_save(self.state_dict(), path)
+
+  def load(self, path: Path) -> None:
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or state.get("kind") != STUDENT_KIND:
+      raise ValueError(f"--resume {path}: not a student checkpoint (a `disagg distill` run writes them)")
+    if state.get("version") != CHECKPOINT_VERSION:
+      raise ValueError(f"--resume {path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
+    if state["spec"] != self.envs.spec.to_dict():
+      raise ValueError(f"--resume {path}: the checkpoint's env spec differs from this run's "
+                       f"(num_envs, observation groups or actions)")
+    self.student.load_state_dict(state["student"])
+    self.optimizer.load_state_dict(state["optimizer"])
+    _set_rng_state(state["rng"], self.generator)
+    self.shuffle_generator.set_state(state["shuffle_rng"])
+    self.iteration = state["iteration"]
+    # Env state and rollout carry belong to one process's envs: restored for a single learner only.
+    if state["env"] is not None and hasattr(self.envs, "load_state_dict") and self.collective is None:
+      self.envs.load_state_dict(state["env"])
+      carry = state["carry"]
+      self.obs = {g: x.to(self.device) for g, x in carry["obs"].items()}
+      self.state = tuple(x.to(self.device) for x in carry["state"])
+      self.teacher_state = tuple(x.to(self.device) for x in carry["teacher_state"])
+      self.starts, self.driver = carry["starts"].to(self.device), carry["driver"].to(self.device)
