@@ -7,7 +7,7 @@ import sys
 
 import tyro
 
-from disagg.config import EvalCfg, PlanCfg, PlayCfg, PlotCfg, TrainCfg
+from disagg.config import DistillCfg, EvalCfg, PlanCfg, PlayCfg, PlotCfg, TrainCfg
 
 QUIET_ENV = "MJLAB_WARP_QUIET"
 """Set to 0 to see Warp report every kernel module it loads or compiles."""
@@ -57,6 +57,28 @@ def train(cfg: TrainCfg, argv: list[str]) -> int:
   return 0
 
 
+def distill(cfg: DistillCfg, argv: list[str]) -> int:
+  """As `train`: one process, one rank of a run, or the launcher of every local rank."""
+  from disagg.rl.distill_run import check_distill_cfg, run_distill
+  from disagg.rl.train import TrainingFault
+
+  if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
+    from disagg.runtime.run import run_rank
+
+    return run_rank(cfg)
+  check_distill_cfg(cfg)
+  if cfg.topology.world_size > 1:
+    from disagg.runtime.launch import launch_local
+
+    return launch_local(argv, cfg, "distill")
+  try:
+    run_distill(cfg)
+  except TrainingFault as err:
+    print(f"disagg distill: {err}", file=sys.stderr)
+    return 3
+  return 0
+
+
 def plan(cfg: PlanCfg, argv: list[str]) -> int:
   from disagg.capacity.command import run_plan
 
@@ -71,7 +93,7 @@ def plot(cfg: PlotCfg, argv: list[str]) -> int:
   return 0
 
 
-COMMANDS = {"train": (TrainCfg, train), "play": (PlayCfg, play), "eval": (EvalCfg, evaluate),
+COMMANDS = {"train": (TrainCfg, train), "distill": (DistillCfg, distill), "play": (PlayCfg, play), "eval": (EvalCfg, evaluate),
             "plan": (PlanCfg, plan), "plot": (PlotCfg, plot)}
 
 

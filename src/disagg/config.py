@@ -9,6 +9,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from disagg.rl.distill import DistillerCfg
 from disagg.rl.learner import LearnerCfg
 from disagg.rl.models import ModelCfg
 from disagg.runtime.topology import TopologyCfg
@@ -110,32 +111,81 @@ class EvalCfg(ViewCfg):
 
 
 @dataclass
-class TrainCfg(TaskSelect):
-  """`disagg train`: PPO on a task, with TensorBoard logs, checkpoints and exact resume."""
+class RunCfg(TaskSelect):
+  """What `train` and `distill` share: iterations, log folder, resume, envs per rank, ranks."""
 
   iterations: int = 100
-  """PPO iterations (each: horizon steps of every env, then the update)."""
+  """Iterations (each: horizon steps of every env, then the update)."""
   log_dir: Path = Path("runs/train")
   """Folder for TensorBoard events and checkpoints (model_<iteration>.pt, last.pt)."""
   resume: Path | None = None
   """Checkpoint to continue from; the run then goes on to --iterations in total."""
-  learner: LearnerCfg = field(default_factory=LearnerCfg)
-  """PPO, network sizes, observation groups, checkpoint interval."""
   num_envs: int = field(default=64)
   """Parallel environments (worlds) of each simulating rank: per sim, or per colocated rank."""
   topology: Annotated[TopologyCfg, tyro.conf.OmitArgPrefixes] = field(default_factory=TopologyCfg)
   """Simulator and learner ranks, devices, timeouts (flags --sims, --learners, --step-timeout, ...)."""
 
+
+def _toy_model(task: str, model: ModelCfg) -> ModelCfg:
+  """`model` with the task's own network defaults (the toys' small ones) in every field left at its global
+  default (a field set to the global default's value counts as left)."""
+  from disagg.tasks.toy import TOY_MODEL, TOY_TASKS
+
+  if task not in TOY_TASKS:
+    return model
+  default = ModelCfg()
+  given = {k: v for k, v in asdict(model).items() if v != getattr(default, k)}
+  return replace(default, **(TOY_MODEL | given))
+
+
+@dataclass
+class TrainCfg(RunCfg):
+  """`disagg train`: PPO on a task, with TensorBoard logs, checkpoints and exact resume."""
+
+  learner: LearnerCfg = field(default_factory=LearnerCfg)
+  """PPO, network sizes, observation groups, checkpoint interval."""
+
   def resolved_learner_cfg(self) -> LearnerCfg:
     """--learner with the task's own network defaults (the toys' small ones) in every --learner.model field
-    left at its global default (a field set to the global default's value counts as left)."""
-    from disagg.tasks.toy import TOY_MODEL, TOY_TASKS
+    left at its global default."""
+    return replace(self.learner, model=_toy_model(self.task, self.learner.model))
 
-    if self.task not in TOY_TASKS:
-      return self.learner
-    default = ModelCfg()
-    given = {k: v for k, v in asdict(self.learner.model).items() if v != getattr(default, k)}
-    return replace(self.learner, model=replace(default, **(TOY_MODEL | given)))
+
+@dataclass
+class DistillCfg(RunCfg):
+  """`disagg distill`: on-policy DAgger of a `disagg train` teacher into a stereo RGB student, with
+  TensorBoard logs, checkpoints and exact resume."""
+
+  task: str = "Disagg-Grasp-KukaAllegro-StereoRGB"
+  """Task the student acts in; its envs also render what the teacher reads (Disagg-Grasp-KukaAllegro-StereoRGB,
+  Disagg-Toy-PixelReachDistill)."""
+  teacher: Path | None = None
+  """The teacher: a `disagg train` checkpoint (of the Depth or the State grasp task for StereoRGB)."""
+  log_dir: Path = Path("runs/distill")
+  """Folder for TensorBoard events and student checkpoints (model_<iteration>.pt, last.pt)."""
+  distill: DistillerCfg = field(default_factory=DistillerCfg)
+  """The schedule, the losses and the student network (--distill.student.encoder resnet18, ...)."""
+
+  def teacher_path(self) -> Path:
+    if self.teacher is None:
+      raise ValueError("--teacher: required (a `disagg train` checkpoint)")
+    return self.teacher
+
+  def resolved_task_cfg(self) -> GraspTaskCfg | None:
+    """The grasp-task config, also emitting the teacher's observation groups and the object position."""
+    cfg = super().resolved_task_cfg()
+    if cfg is None:
+      return None
+    from disagg.rl.teacher import read_checkpoint
+
+    groups = read_checkpoint(self.teacher_path())["groups"]["actor"]
+    cfg.extra_obs = (*(g for g in ("depth", "object") if g in groups), "object_pos")
+    return cfg
+
+  def resolved_distill_cfg(self) -> DistillerCfg:
+    """--distill with the task's own student network defaults (the toys' small ones), as train's."""
+    student = replace(self.distill.student, model=_toy_model(self.task, self.distill.student.model))
+    return replace(self.distill, student=student)
 
 
 @dataclass

@@ -15,6 +15,25 @@ def known_tasks() -> list[str]:
   return [*GRASP_TASKS, *TOY_TASKS, *(t for t in list_tasks() if t not in GRASP_TASKS)]
 
 
+DISTILL_TEACHERS = {
+  "Disagg-Grasp-KukaAllegro-StereoRGB": ("Disagg-Grasp-KukaAllegro-Depth", "Disagg-Grasp-KukaAllegro-State",
+                                         "Disagg-Grasp-KukaAllegro-StereoRGB"),
+  "Disagg-Toy-PixelReachDistill": ("Disagg-Toy-PixelReachDistill",),
+}
+"""Task a student is distilled in -> the tasks whose checkpoints may teach it (their envs render what the
+teacher reads: depth or the object state, beside the student's stereo pair)."""
+
+
+def check_teacher_task(task: str, teacher_task: str | None, path) -> None:
+  """Refuse distilling in `task`, or from a teacher trained on `teacher_task`, that cannot work."""
+  if task not in DISTILL_TEACHERS:
+    raise ValueError(f"--task {task}: distillation needs a task with the student's images and the teacher's "
+                     f"inputs in one env: one of {', '.join(DISTILL_TEACHERS)}")
+  if teacher_task is not None and teacher_task not in DISTILL_TEACHERS[task]:
+    raise ValueError(f"--teacher {path}: trained on task {teacher_task}; a student in --task {task} learns from "
+                     f"one of {', '.join(DISTILL_TEACHERS[task])}")
+
+
 def check_task(task: str) -> None:
   if task not in known_tasks():
     raise ValueError(f"--task {task}: unknown; must be one of {', '.join(known_tasks())}")
