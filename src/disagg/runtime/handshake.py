@@ -69,15 +69,20 @@ def sim_handshake(spec: EnvSpec, learner_rank: int, device, phases: int = 1) -> 
     raise HandshakeError(verdict)
 
 
-def learner_handshake(sim_ranks: tuple[int, ...], device, phases: int = 1, timeout: float | None = None) -> list[EnvSpec]:
+def learner_handshake(sim_ranks: tuple[int, ...], device, phases: int = 1, timeout: float | None = None,
+                      required: tuple[str, ...] = ()) -> list[EnvSpec]:
   """Receive every sim's spec (each within `timeout` seconds, if given: a sim builds its envs first),
   check them against the first (and the same env count and pipeline phases, so that every message has one
-  layout), answer all; raise on a mismatch."""
+  layout) and that each has the `required` observation groups (a distillation's: the teacher's and the
+  student's), answer all; raise on a mismatch."""
   sent = [json.loads(_recv_bytes(r, device, timeout)) for r in sim_ranks]
   specs = [EnvSpec.from_dict(d) for d in sent]
   problems = []
   for rank, d, spec in zip(sim_ranks, sent, specs):
     diffs = [spec_difference(specs[0], spec)]
+    missing = [g for g in required if g not in spec.names]
+    if missing:
+      diffs.append(f"no observation group {', '.join(missing)} (the run reads {', '.join(required)})")
     if spec.num_envs != specs[0].num_envs:
       diffs.append(f"num_envs {spec.num_envs} per phase (expected {specs[0].num_envs}; every sim of a learner "
                    f"runs as many)")

@@ -52,8 +52,9 @@ def _stop(procs: list[subprocess.Popen], grace: float) -> None:
         p.wait()
 
 
-def launch_local(argv: list[str], cfg) -> int:
-  """Run every rank of `cfg`'s topology as a child of this process; returns the run's exit code."""
+def launch_local(argv: list[str], cfg, command: str = "train") -> int:
+  """Run every rank of `cfg`'s topology (`disagg <command> argv`) as a child of this process; returns the
+  run's exit code."""
   topo = cfg.topology
   world = topo.world_size
   num_gpus = torch.cuda.device_count()
@@ -67,7 +68,7 @@ def launch_local(argv: list[str], cfg) -> int:
   threads = os.environ.get("OMP_NUM_THREADS") or str(max(1, (os.cpu_count() or 1) // world))
   base = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "WORLD_SIZE": str(world),
           "LOCAL_WORLD_SIZE": str(world), "OMP_NUM_THREADS": threads}
-  cmd = [sys.executable, "-m", "disagg.cli", "train", *argv]
+  cmd = [sys.executable, "-m", "disagg.cli", command, *argv]
   previous = {s: signal.signal(s, _interrupt) for s in STOP_SIGNALS}
   grace = topo.step_timeout + 30.0
   procs: list[subprocess.Popen] = []

@@ -38,16 +38,19 @@ class SimulatorError(EnvGroupError):
 
 class RemoteEnvs(EnvGroup):
   def __init__(self, sim_ranks: tuple[int, ...], device, comm_device, step_timeout: float, phases: int = 1,
-               start_timeout: float | None = None, defer_status: bool | None = None) -> None:
+               start_timeout: float | None = None, defer_status: bool | None = None,
+               required: tuple[str, ...] = ()) -> None:
     """`defer_status`: check each step's status words one step later, from an asynchronous host copy, so
-    that reading them never waits for the device (default: when the messages land in GPU memory)."""
+    that reading them never waits for the device (default: when the messages land in GPU memory);
+    `required`: observation groups the handshake refuses a sim without."""
     self.sim_ranks, self.device, self.phases = tuple(sim_ranks), torch.device(device), phases
     self.comm_device = torch.device(comm_device)
     self.defer_status = self.comm_device.type != "cpu" if defer_status is None else defer_status
     self.step_timeout = timedelta(seconds=step_timeout)
     self.timeout = timedelta(seconds=start_timeout or step_timeout)  # until every phase's first step is in
     self._starting = set(range(phases))  # the phases whose first step is still to come
-    self.sim_specs = learner_handshake(self.sim_ranks, self.comm_device, phases, self.timeout.total_seconds())
+    self.sim_specs = learner_handshake(self.sim_ranks, self.comm_device, phases, self.timeout.total_seconds(),
+                                       required)
     first = self.sim_specs[0]  # the handshake made every sim's spec (per phase) the same
     self.spec = EnvSpec(obs=first.obs, action_dim=first.action_dim, num_envs=first.num_envs * self.blocks,
                         episode_length=first.episode_length, reward_terms=first.reward_terms,

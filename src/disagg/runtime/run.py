@@ -49,10 +49,22 @@ def plan(cfg, env: Mapping[str, str], num_gpus: int) -> tuple[Placement, str]:
   return ranks[rank], backend(cfg.topology, ranks, per_node)
 
 
-def run_rank(cfg) -> int:
-  """Run this process's part of `cfg` (a TrainCfg); returns its exit code."""
-  from disagg.envs.factory import make_env_group
+def _command(cfg):
+  """(check, run, observation groups the sims must send) of `cfg`'s command: train or distill."""
+  from disagg.config import DistillCfg
+
+  if isinstance(cfg, DistillCfg):
+    from disagg.rl.distill_run import check_distill_cfg, required_groups, run_distill
+
+    return check_distill_cfg, run_distill, required_groups(cfg)
   from disagg.rl.train import check_train_cfg, run_train
+
+  return check_train_cfg, run_train, ()
+
+
+def run_rank(cfg) -> int:
+  """Run this process's part of `cfg` (a TrainCfg or a DistillCfg); returns its exit code."""
+  from disagg.envs.factory import make_env_group
   from disagg.runtime.collective import Collective
   from disagg.runtime.remote import RemoteEnvs
   from disagg.runtime.sim_worker import run_sim
@@ -60,7 +72,8 @@ def run_rank(cfg) -> int:
   topo = cfg.topology
   here, kind = plan(cfg, os.environ, torch.cuda.device_count())
   rank, world = here.rank, topo.world_size
-  task_cfg = check_train_cfg(cfg)
+  check, learn, required = _command(cfg)
+  task_cfg = check(cfg)
   if here.device.startswith("cuda"):
     torch.cuda.set_device(here.device)
   comm_device = here.device if kind == "nccl" else "cpu"
@@ -84,13 +97,13 @@ def run_rank(cfg) -> int:
     per_learner = n * topo.sims if topo.sims > 0 else n
     if here.role == "learner":
       envs = RemoteEnvs(here.sim_ranks, here.device, comm_device, topo.step_timeout, phases=topo.pipeline,
-                        start_timeout=topo.start_timeout)
+                        start_timeout=topo.start_timeout, required=required)
     else:
       envs = make_env_group(cfg.task, n, here.device, cfg.seed, task_cfg=task_cfg, env_offset=here.learner_index * n)
     collective = None
     if topo.learners > 1:
       collective = Collective(learner_group, comm_device, here.learner_ranks, topo.step_timeout, topo.start_timeout)
-    run_train(cfg, envs=envs, device=here.device, collective=collective,
+    learn(cfg, envs=envs, device=here.device, collective=collective,
               env_offset=here.learner_index * per_learner, total_envs=topo.learners * per_learner,
               is_main=here.learner_index == 0, rank=rank)
     return 0
