@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import table2  # noqa: E402
@@ -80,3 +81,21 @@ def test_the_capacity_protocol_refuses_a_figure_count_or_a_file_of_another_resol
     capacity.main(["--from", str(figures / "plan_cpu_160x120.json"), str(figures / "plan_cpu_160x120.json"),
                    "--out", str(tmp_path / "b")])
   assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_the_distill_teachers_protocol_runs_both_teacher_kinds_on_the_toy(tmp_path):
+  """--smoke: a depth-image teacher and a state (vector) teacher of the PixelReachDistill toy, each trained
+  and distilled for 2 iterations (four CPU processes, about a minute on two cores); the table and the plot."""
+  script = Path(__file__).resolve().parents[1] / "experiments" / "distill_teachers.py"
+  done = subprocess.run([sys.executable, str(script), "--smoke", "--out", str(tmp_path)], capture_output=True,
+                        text=True, timeout=600)
+  assert done.returncode == 0, done.stderr[-3000:]
+  assert "| depth | 1 |" in done.stdout and "| state | 1 |" in done.stdout
+  rows = json.loads((tmp_path / "table.json").read_text())
+  assert [r["teacher"] for r in rows] == ["depth", "state"] and all(len(r["return_student"]) == 1 for r in rows)
+  for kind, group in (("depth", "depth"), ("state", "object")):
+    teacher = torch.load(tmp_path / "teachers" / kind / "seed0" / "last.pt", weights_only=False)
+    assert group in teacher["groups"]["actor"]
+    student = torch.load(tmp_path / "students" / kind / "seed0" / "last.pt", weights_only=False)
+    assert student["kind"] == "student" and student["teacher"]["groups"] == teacher["groups"]["actor"]
+  assert (tmp_path / "students.png").stat().st_size > 0
