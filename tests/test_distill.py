@@ -215,3 +215,17 @@ def test_grasp_distillation_on_two_simulators(tmp_path, depth_teacher):
   assert state["iteration"] == 2 and state["spec"]["num_envs"] == 4 and state["kind"] == "student"
   names = [o["name"] for o in state["spec"]["obs"]]
   assert {"depth", "stereo_rgb", "object_pos"} <= set(names)
+
+
+def test_data_parallel_distillation_on_the_toy(tmp_path):
+  """--learners 2: two colocated learners, each with its own envs, gradients and statistics all-reduced."""
+  teacher = scripted_teacher(tmp_path / "teacher.pt")
+  log_dir = tmp_path / "dp"
+  run = subprocess.run([sys.executable, "-m", "disagg.cli", "distill", "--task", TOY, "--teacher", str(teacher),
+                        "--device", "cpu", "--learners", "2", "--num-envs", "8", "--iterations", "2", "--log-dir",
+                        str(log_dir), "--distill.horizon", "8", "--distill.seq-len", "8"],
+                       capture_output=True, text=True, timeout=600)
+  assert run.returncode == 0, run.stderr[-3000:]
+  assert scalars(log_dir, "perf/env_steps") == [128.0, 256.0]  # 8 steps x 16 envs of both learners
+  assert scalars(log_dir, "distill/episodes_student") == [16.0, 16.0]  # both learners' episodes counted
+  assert torch.load(log_dir / "last.pt", weights_only=False)["iteration"] == 2
