@@ -203,6 +203,23 @@ def test_grasp_distillation_runs_locally_with_both_success_rates(tmp_path, depth
   assert summary["iterations"] == 2 and 0.0 <= summary["success_student"] <= 1.0
 
 
+def test_the_state_teacher_baseline_is_one_flag_apart(tmp_path):
+  """A State-task teacher: the student's envs then render the teacher's noisy object view, not depth."""
+  teacher_dir, log_dir = tmp_path / "state_teacher", tmp_path / "student"
+  assert main(["train", "--task", "Disagg-Grasp-KukaAllegro-State", "--num-envs", "2", "--iterations", "1",
+               "--device", "cpu", "--log-dir", str(teacher_dir), "--learner.ppo.epochs", "1",
+               "--learner.ppo.num-minibatches", "1", "--learner.model.actor-rnn-hidden", "0",
+               "--learner.model.critic-rnn-hidden", "0", "--learner.model.actor-mlp", "16,",
+               "--learner.model.critic-mlp", "16,"]) == 0
+  code = main(["distill", "--task", STEREO, "--teacher", str(teacher_dir / "last.pt"), "--num-envs", "2",
+               "--iterations", "1", "--resolution", "80x60", "--device", "cpu", "--log-dir", str(log_dir),
+               "--distill.horizon", "4", "--distill.seq-len", "4", *TINY])
+  assert code == 0
+  state = torch.load(log_dir / "last.pt", weights_only=False)
+  names = [o["name"] for o in state["spec"]["obs"]]
+  assert "object" in names and "depth" not in names and state["teacher"]["groups"] == ("proprio", "object")
+
+
 def test_grasp_distillation_on_two_simulators(tmp_path, depth_teacher):
   log_dir = tmp_path / "sims"
   run = subprocess.run([sys.executable, "-m", "disagg.cli", "distill", "--task", STEREO, "--teacher", str(depth_teacher),

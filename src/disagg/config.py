@@ -14,6 +14,7 @@ from disagg.rl.learner import LearnerCfg
 from disagg.rl.models import ModelCfg
 from disagg.runtime.topology import TopologyCfg
 from disagg.tasks.grasp import GraspTaskCfg
+from disagg.tasks.grasp.env_cfg import EXTRA_OBS
 from disagg.tasks.grasp.cameras import parse_resolution
 
 Device = Literal["cpu", "cuda"]
@@ -179,7 +180,8 @@ class DistillCfg(RunCfg):
     from disagg.rl.teacher import read_checkpoint
 
     groups = read_checkpoint(self.teacher_path())["groups"]["actor"]
-    cfg.extra_obs = (*(g for g in ("depth", "object") if g in groups), "object_pos")
+    wanted = (*cfg.extra_obs, *(g for g in ("depth", "object") if g in groups), self.distill.student.aux_group)
+    cfg.extra_obs = tuple(dict.fromkeys(g for g in wanted if g in EXTRA_OBS))
     return cfg
 
   def resolved_distill_cfg(self) -> DistillerCfg:
