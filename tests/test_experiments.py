@@ -85,7 +85,7 @@ def test_the_capacity_protocol_refuses_a_figure_count_or_a_file_of_another_resol
 
 def test_the_distill_teachers_protocol_runs_both_teacher_kinds_on_the_toy(tmp_path):
   """--smoke: a depth-image teacher and a state (vector) teacher of the PixelReachDistill toy, each trained
-  and distilled for 2 iterations (four CPU processes, about a minute on two cores); the table and the plot."""
+  and distilled for 2 iterations (four CPU processes, about 45 s on two cores); the table and the plot."""
   script = Path(__file__).resolve().parents[1] / "experiments" / "distill_teachers.py"
   done = subprocess.run([sys.executable, str(script), "--smoke", "--out", str(tmp_path)], capture_output=True,
                         text=True, timeout=600)

@@ -40,6 +40,7 @@ class DistillerCfg:
   """What the student learns from and how."""
 
   student: StudentCfg = field(default_factory=StudentCfg)
+  """The student network (--distill.student.encoder resnet18, its sizes, groups, aux head)."""
   horizon: int = 16
   """Steps per env per iteration."""
   seq_len: int = 16
