@@ -16,17 +16,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from torch import nn
 
 from disagg.cli import main
 from disagg.envs.spec import EnvSpec, ObsSpec
 from disagg.rl import LearnerCfg, ModelCfg, Policy
-from disagg.rl.export import LOADERS, export, exportable, zero_state
+from disagg.rl.export import export, zero_state
+from disagg.rl.student import STUDENT_KIND, Student, StudentCfg
 
 SPEC = EnvSpec(obs=(ObsSpec("proprio", (5,), "float32"), ObsSpec("privileged", (4,), "float32"),
-                    ObsSpec("depth", (1, 12, 16), "uint16"), ObsSpec("stereo", (2, 3, 12, 16), "uint8")),
+                    ObsSpec("depth", (1, 12, 16), "uint16"), ObsSpec("stereo", (2, 3, 12, 16), "uint8"),
+                    ObsSpec("object_pos", (3,), "float32")),
                action_dim=3, num_envs=4, episode_length=50)
 ACTOR, CRITIC = ("proprio", "depth", "stereo"), ("proprio", "privileged")
+STUDENT_ACTOR = ("proprio", "stereo")  # the stereo pair, each view through one shared encoder
 ENVS, STEPS = 3, 20  # the exports are traced at 2 envs: 3 checks the dynamic batch dimension
 STARTS = {0: (0, 1, 2), 7: (0,), 12: (1, 2), 15: (0,)}
 """Step -> the envs that begin an episode there."""
@@ -110,39 +112,34 @@ def max_diff(got: list[dict], want: list[dict]) -> dict[str, float]:
   return {k: max(float(np.abs(g[k] - w[k].numpy()).max()) for g, w in zip(got, want)) for k in want[0]}
 
 
-class Student(nn.Module):
-  """Stands for the stereo student: an actor alone with
-  `initial_state`, and extra predictions beside the action."""
-
-  def __init__(self, policy: Policy) -> None:
-    super().__init__()
-    self.policy, self.actor_groups = policy, policy.actor_groups
-    self.object_head = nn.Linear(policy.actor_core.out_dim, 3)
-
-  def initial_state(self, n: int, device):  # an actor alone: its zero state is its initial state
-    return self.policy.deploy_state(n, device)
-
-  def deploy_step(self, obs, state, starts):
-    x, state = self.policy.actor_core(self.policy.actor_features(obs), state, starts)
-    return self.policy.mu(self.policy.actor_mlp(x)), state, {"object_pos": self.object_head(x), "aux": x[:, :2]}
+def make_student_checkpoint(path) -> Student:
+  """A stereo student saved in `disagg distill`'s checkpoint layout, its normalizer far from the identity."""
+  torch.manual_seed(3)
+  cfg = StudentCfg(model=ModelCfg(conv_channels=(4, 8), embedding_dim=8, actor_rnn_hidden=16, actor_rnn_layers=2,
+                                  actor_mlp=(16,)), aux_mlp=(16,))
+  student = Student(SPEC, cfg, STUDENT_ACTOR, aux_dim=3)
+  with torch.no_grad():
+    for encoder in student.encoders.values():
+      encoder.head.weight.mul_(10.0)
+  student.update_normalizers({"proprio": torch.randn(256, 5, generator=torch.Generator().manual_seed(4)) * 4 + 3})
+  torch.save({"kind": STUDENT_KIND, "version": 2, "iteration": 3, "student": student.state_dict(),
+              "spec": SPEC.to_dict(), "groups": {"actor": STUDENT_ACTOR},
+              "config": {"student": asdict(cfg), "clip_actions": 1.0}}, path)
+  return student.eval()
 
 
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory):
-  """A recurrent image policy exported through the CLI, an MLP actor and a student-like model with extras
-  through `export`, both formats."""
+  """A recurrent image policy exported through the CLI, an MLP actor and a stereo student (its
+  object-position head a second output) through `export`, both formats."""
   root = tmp_path_factory.mktemp("export")
   models = {"lstm": make_checkpoint(root / "lstm.pt", 16), "mlp": make_checkpoint(root / "mlp.pt", 0)}
-  models["student"] = Student(make_checkpoint(root / "student.pt", 16)).eval()
-  state = torch.load(root / "student.pt", weights_only=False)
-  torch.save(state | {"kind": "student"}, root / "student.pt")
-  with pytest.MonkeyPatch.context() as patch:
-    patch.setitem(LOADERS, "student", lambda path, state: exportable(models["student"], state, "student"))
-    for fmt in ("onnx", "torchscript"):
-      code = main(["export", "--checkpoint", str(root / "lstm.pt"), "--format", fmt, "--out", str(root / f"lstm_{fmt}")])
-      assert code == 0
-      for name in ("mlp", "student"):
-        export(root / f"{name}.pt", fmt, root / f"{name}_{fmt}")
+  models["student"] = make_student_checkpoint(root / "student.pt")
+  for fmt in ("onnx", "torchscript"):
+    code = main(["export", "--checkpoint", str(root / "lstm.pt"), "--format", fmt, "--out", str(root / f"lstm_{fmt}")])
+    assert code == 0
+    for name in ("mlp", "student"):
+      export(root / f"{name}.pt", fmt, root / f"{name}_{fmt}")
   return root, models
 
 
@@ -179,7 +176,7 @@ def test_exported_actor_reproduces_deploy_step_over_a_rollout(exports, actor, fm
   print(f"\n{actor} {fmt}: max |exported - deploy_step| over {STEPS} steps of {ENVS} envs: "
         + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
   assert set(diffs) == {"lstm": {"action", "h_out", "c_out"}, "mlp": {"action"},
-                        "student": {"action", "object_pos", "aux", "h_out", "c_out"}}[actor]
+                        "student": {"action", "object_pos", "h_out", "c_out"}}[actor]
   assert all(v < TOLERANCE for v in diffs.values()), diffs
   if actor != "mlp":  # the graph reads the state it is given: perturbed at step 9, actions change from there
     perturbed = deployed(root / f"{actor}_{fmt}", obs, perturb_at=9)
@@ -204,7 +201,7 @@ def test_export_json_describes_the_graph(exports):
   # A model's extra predictions are outputs after the action, in name order, each with its shape.
   student = json.loads((root / "student_onnx" / "export.json").read_text())
   assert [(o["name"], o["shape"]) for o in student["outputs"]] == [
-    ("action", ["N", 3]), ("aux", ["N", 2]), ("object_pos", ["N", 3]), ("h_out", [2, "N", 16]), ("c_out", [2, "N", 16])]
+    ("action", ["N", 3]), ("object_pos", ["N", 3]), ("h_out", [2, "N", 16]), ("c_out", [2, "N", 16])]
   session = onnxruntime.InferenceSession(str(root / "student_onnx" / "actor.onnx"), providers=["CPUExecutionProvider"])
   assert [o.name for o in session.get_outputs()] == [o["name"] for o in student["outputs"]]
   assert student["kind"] == "student" and max(student["check"]["max_abs_diff"].values()) < TOLERANCE
@@ -228,7 +225,10 @@ def _plain_pickle(path):
   (lambda p: torch.save({"policy": {}, "iteration": 3}, p), "not a disagg checkpoint (no 'version', 'spec', 'groups', 'config')"),
   (lambda p: torch.save({"version": 2, "policy": {}, "spec": SPEC.to_dict(), "groups": {"actor": ["nope"], "critic": []},
                          "config": {"model": {}}}, p), "its spec, config, groups and weights do not make a policy"),
-  (lambda p: torch.save({"kind": "critic"}, p), "kind 'critic' cannot be exported (known: policy)"),
+  (lambda p: torch.save({"kind": "student", "version": 2, "spec": SPEC.to_dict(), "groups": {"actor": ["nope"]},
+                         "config": {"student": {"model": {}}}, "student": {}}, p),
+   "its spec, config, groups and weights do not make a student"),
+  (lambda p: torch.save({"kind": "critic"}, p), "kind 'critic' cannot be exported (known: policy, student)"),
   (lambda p: None, "no such checkpoint"),
 ])
 def test_what_is_not_a_checkpoint_is_refused_and_nothing_is_written(tmp_path, capsys, write, message):

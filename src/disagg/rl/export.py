@@ -82,10 +82,20 @@ def exportable(model: nn.Module, state: dict, kind: str) -> Exportable:
   return Exportable(model, EnvSpec.from_dict(state["spec"]), kind, clip, state.get("iteration"))
 
 
-LOADERS = {"policy": _policy}
-"""Checkpoint kind (its "kind" entry, "policy" when absent) -> (path, loaded dict) -> Exportable. A kind
-whose module has a loader of its own joins with one entry, e.g. the student's `"student": lambda path,
-state: exportable(load_student(path, "cpu"), state, "student")`."""
+def _student(path: Path, state: dict) -> Exportable:
+  """A `disagg distill` checkpoint: the stereo student, its object-position head a second output."""
+  from disagg.rl.student import load_student
+
+  try:
+    student = load_student(path, "cpu")
+  except (KeyError, TypeError, RuntimeError) as err:
+    raise ValueError(f"--checkpoint {path}: its spec, config, groups and weights do not make a student "
+                     f"({type(err).__name__}: {str(err).splitlines()[0]})") from err
+  return exportable(student, state, "student")
+
+
+LOADERS = {"policy": _policy, "student": _student}
+"""Checkpoint kind (its "kind" entry, "policy" when absent) -> (path, loaded dict) -> Exportable."""
 
 
 def load_exportable(path: Path) -> Exportable:
