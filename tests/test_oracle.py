@@ -6,7 +6,8 @@ import torch
 
 from disagg.tasks import make_env, task_cfg
 from disagg.tasks.grasp import mdp
-from disagg.tasks.grasp.oracle import GraspOracle, OracleCfg
+from disagg.tasks.grasp.actions import SYNERGY_NAMES
+from disagg.tasks.grasp.oracle import THUMB_SYNERGIES, GraspOracle, OracleCfg
 
 STATE = "Disagg-Grasp-KukaAllegro-State"
 NUM_ENVS = 3  # objects 000_cuboid, 001_cylinder, 002_sphere
@@ -24,11 +25,15 @@ def _run(oracle_cfg: OracleCfg):
   oracle = GraspOracle(env, cfg.table.goal, oracle_cfg)
   steps = round((oracle._t_lift + oracle_cfg.lift_check_s + 0.2) / env.step_dt)
   rise = torch.full((NUM_ENVS,), -1.0)
+  hands = []  # [steps] the synergy actions [N, 5] of each step
   for step in range(steps):
-    env.step(oracle())
+    action = oracle()
+    hands.append(action[:, 6:].clone())
+    env.step(action)
     if (step + 1) * env.step_dt > oracle._t_lift:
       _, bottom, _, _ = oracle._object_shape()
       rise = torch.maximum(rise, (bottom - oracle._grasp_bottom).cpu())
+  oracle.hands = hands
   return env, oracle, rise
 
 
@@ -38,6 +43,15 @@ def test_the_oracle_lifts_objects_and_retries_only_those_it_missed():
   assert lifted.any(), rise
   assert (oracle._attempt_start[lifted] == 0).all(), "a lifted object must not start a new attempt"
   assert (oracle._attempt_start[~lifted] > 0).all(), "a missed object must start a new attempt"
+  # The hand opens, then the thumb closes alone for thumb_lead_s, then the fingers follow.
+  c, dt = oracle.cfg, env.step_dt
+  assert c.thumb_lead_s > 0
+  at = lambda t: oracle.hands[round(t / dt)]  # noqa: E731
+  thumb = torch.tensor([n in THUMB_SYNERGIES for n in SYNERGY_NAMES])
+  assert torch.equal(at(oracle._t_close - dt), oracle._open)
+  lead = at(oracle._t_close + 0.5 * c.thumb_lead_s)
+  assert torch.equal(lead[:, thumb], oracle._closed[:, thumb]) and torch.equal(lead[:, ~thumb], oracle._open[:, ~thumb])
+  assert torch.equal(at(oracle._t_close + c.thumb_lead_s + dt), oracle._closed)
 
 
 def test_an_object_not_up_at_the_check_starts_a_new_attempt():
@@ -54,3 +68,5 @@ def test_an_object_not_up_at_the_check_starts_a_new_attempt():
 def test_bad_oracle_timings_are_refused():
   with pytest.raises(ValueError, match="OracleCfg.lift_check_s -1"):
     OracleCfg(lift_check_s=-1)
+  with pytest.raises(ValueError, match=r"OracleCfg.thumb_lead_s 0.9: must be in \[0, close_s 0.8\)"):
+    OracleCfg(thumb_lead_s=0.9)

@@ -2,8 +2,9 @@
 
 It shows that the task can be solved through its actions: shape the hand as a claw (fingers and thumb
 pointing down on either side), move it above the object, descend until the fingertips are just above the
-table, close the synergies (fingers and thumb squeeze the object from opposite sides along the finger
-direction), carry the object to the goal and hold it there. It reads the object's pose and its collision mesh from the simulator (the shape's vertices in
+table, close the thumb and then the fingers (they push the object against the thumb and squeeze it from
+the opposite side along the finger direction), carry the object to the goal on a minimum-jerk path and hold
+it there. It reads the object's pose and its collision mesh from the simulator (the shape's vertices in
 the world give its bottom, top, centre and long horizontal axis) and turns each desired palm pose into
 the action that commands it, inverting the action's boxes. Each world's script runs on its own episode
 clock, so a world that resets (time-out, object out, held success) starts over; a world whose object is
@@ -36,6 +37,9 @@ class OracleCfg:
   """Time to close the fingers before lifting [s]."""
   lift_s: float = 1.5
   """Time to carry the object to the goal; then the hand holds still [s]."""
+  smooth_carry: bool = True
+  """Carry on a minimum-jerk profile (it starts and stops at rest) instead of at constant speed, whose
+  jolts at the start and at the goal shake the object out of the claw."""
   approach_height: float = 0.12
   """Height of the palm above its grasp height while approaching [m]."""
   palm_height: float = 0.115
@@ -49,9 +53,10 @@ class OracleCfg:
   finger_offset: float = 0.03
   """How far from the knuckles toward the fingertips the object's centre sits at the grasp: midway
   between the claw's fingertips and thumb tip [m]."""
-  thumb_lead_s: float = 0.0
+  thumb_lead_s: float = 0.3
   """The thumb closes this long before the fingers (within `close_s`): it stands as a wall the fingers
-  then push the object against, instead of both sides meeting it at once [s]."""
+  then push the object against, instead of both sides meeting it at once, which pushed small objects
+  5-25 cm away [s]."""
   lift_check_s: float = 0.6
   """This long after the lift starts (and from then on), an object that is not above the table starts a
   new attempt: the hand opens and the script begins again from the approach [s]."""
@@ -206,7 +211,8 @@ class GraspOracle:
     sunk[:, 2] = torch.maximum(sunk[:, 2] - sink * c.close_descent, self._grasp_top + c.palm_thickness + c.top_gap)
     # Carry the object to the goal, then servo the palm on the object's error from the goal.
     carry = ((t - self._t_lift) / c.lift_s).clamp(0.0, 1.0).unsqueeze(-1)
-    carried = self._lift_palm + carry * (self._goal - self._lift_obj)
+    progress = carry * carry * carry * (10.0 - 15.0 * carry + 6.0 * carry * carry) if c.smooth_carry else carry
+    carried = self._lift_palm + progress * (self._goal - self._lift_obj)
     lifted = torch.where(carry < 1.0, carried, palm + (self._goal - centre))
     pos = torch.where((t < self._t_close).unsqueeze(-1), above + descend * (grasp - above),
                       torch.where((t < self._t_lift).unsqueeze(-1), sunk, lifted))
