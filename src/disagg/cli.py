@@ -36,47 +36,37 @@ def evaluate(cfg: EvalCfg, argv: list[str]) -> int:
   return 0
 
 
-def train(cfg: TrainCfg, argv: list[str]) -> int:
+def _learn(cfg, argv: list[str], command: str, check, run) -> int:
   """One process, or (under torchrun / our launcher) one rank, or the launcher of every local rank."""
-  from disagg.rl.train import TrainingFault, check_train_cfg, run_train
+  from disagg.rl.run_loop import TrainingFault
 
   if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
     from disagg.runtime.run import run_rank
 
     return run_rank(cfg)
-  check_train_cfg(cfg)
+  check(cfg)
   if cfg.topology.world_size > 1:
     from disagg.runtime.launch import launch_local
 
-    return launch_local(argv, cfg)
+    return launch_local(argv, cfg, command)
   try:
-    run_train(cfg)
+    run(cfg)
   except TrainingFault as err:
-    print(f"disagg train: {err}", file=sys.stderr)
+    print(f"disagg {command}: {err}", file=sys.stderr)
     return 3
   return 0
+
+
+def train(cfg: TrainCfg, argv: list[str]) -> int:
+  from disagg.rl.train import check_train_cfg, run_train
+
+  return _learn(cfg, argv, "train", check_train_cfg, run_train)
 
 
 def distill(cfg: DistillCfg, argv: list[str]) -> int:
-  """As `train`: one process, one rank of a run, or the launcher of every local rank."""
   from disagg.rl.distill_run import check_distill_cfg, run_distill
-  from disagg.rl.train import TrainingFault
 
-  if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
-    from disagg.runtime.run import run_rank
-
-    return run_rank(cfg)
-  check_distill_cfg(cfg)
-  if cfg.topology.world_size > 1:
-    from disagg.runtime.launch import launch_local
-
-    return launch_local(argv, cfg, "distill")
-  try:
-    run_distill(cfg)
-  except TrainingFault as err:
-    print(f"disagg distill: {err}", file=sys.stderr)
-    return 3
-  return 0
+  return _learn(cfg, argv, "distill", check_distill_cfg, run_distill)
 
 
 def plan(cfg: PlanCfg, argv: list[str]) -> int:

@@ -2,22 +2,17 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from collections import deque
 from pathlib import Path
 
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
-
 from disagg.config import DistillCfg
 from disagg.envs.factory import check_teacher_task, make_env_group
-from disagg.envs.spec import EnvGroupError
 from disagg.eval.play import resolve_device
 from disagg.rl.distill import Distiller
-from disagg.rl.faults import PeerFault, StopSignals
+from disagg.rl.run_loop import Loop, close_envs, run_iterations
 from disagg.rl.teacher import load_teacher, read_checkpoint
-from disagg.rl.train import LAST, SUMMARY, TrainingFault, _close, write_json
+
 
 def check_distill_cfg(cfg: DistillCfg):
   """Validate everything that can be checked before any env exists or anything is written; returns the
@@ -52,13 +47,6 @@ def required_groups(cfg: DistillCfg) -> tuple[str, ...]:
   return tuple(dict.fromkeys((*teacher, *student, cfg.distill.student.aux_group)))
 
 
-def _save(distiller: Distiller, log_dir: Path) -> Path:
-  path = log_dir / f"model_{distiller.iteration}.pt"
-  distiller.save(path)
-  distiller.save(log_dir / LAST)
-  return path
-
-
 def run_distill(cfg: DistillCfg, envs=None, device: str | None = None, collective=None, env_offset: int = 0,
                 total_envs: int | None = None, is_main: bool = True, rank: int = 0) -> Distiller:
   """Distill on `envs` (default: a local env group for the task); only the main learner logs and saves,
@@ -76,67 +64,28 @@ def run_distill(cfg: DistillCfg, envs=None, device: str | None = None, collectiv
       distiller.load(cfg.resume)
       print(f"[disagg] resumed {cfg.resume} at iteration {distiller.iteration}")
   except Exception:
-    _close(envs)
+    close_envs(envs)
     raise
-  log_dir = Path(cfg.log_dir)
-  writer = None
-  if is_main:
-    log_dir.mkdir(parents=True, exist_ok=True)
-    writer = SummaryWriter(log_dir=str(log_dir))
-  bar = tqdm(total=cfg.iterations, initial=distiller.iteration, desc=f"distill {cfg.task}", unit="it",
-             dynamic_ncols=True, disable=not is_main)
-  signals = StopSignals().install()
-
-  def stop_save() -> Path:
-    if is_main:
-      return _save(distiller, log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    path = log_dir / f"last_rank{rank}.pt"
-    distiller.save(path)
-    return path
-
   recent = {k: deque(maxlen=RECENT) for k in SUMMARY_KEYS}
-  try:
-    while distiller.iteration < cfg.iterations:
-      try:
-        stats = distiller.iterate()
-      except (EnvGroupError, PeerFault) as err:
-        with signals.held(raise_after=False):
-          path = stop_save()
-        raise TrainingFault(f"{err}; saved {path} (resume with --resume {log_dir / LAST})") from err
-      for key, values in recent.items():
-        if key in stats:
-          values.append(stats[key])
-      if writer is not None:
-        for key, value in stats.items():
-          writer.add_scalar(key, value, distiller.iteration)
-      bar.update(1)
-      bar.set_postfix({"steps/s": f"{stats['perf/env_steps_per_s']:.0f}",
-                       "action": f"{stats['distill/action_loss']:.4f}",
-                       "pos_cm": f"{stats['distill/object_pos_error_cm']:.1f}",
-                       "teacher_p": f"{stats['distill/teacher_prob']:.2f}"})
-      if is_main and distiller.iteration % distiller.cfg.save_interval == 0:
-        with signals.held():
-          _save(distiller, log_dir)
-    if is_main:
-      with signals.held():
-        path = _save(distiller, log_dir)
-      print(f"[disagg] {distiller.iteration} iterations; student checkpoint {path}")
-      summary = {"iterations": distiller.iteration, "wall_s": time.perf_counter() - started,
-                 "env_steps": distiller.iteration * distiller.cfg.horizon * distiller.total_envs,
-                 **{key.replace("/", "_").removeprefix("distill_"): sum(v) / len(v) if v else None
-                    for key, v in recent.items()}}
-      write_json(summary, log_dir / SUMMARY)
-      print(f"[disagg] wrote {log_dir / SUMMARY}")
-  except KeyboardInterrupt:
-    with signals.held(raise_after=False):
-      path = stop_save()
-    print(f"\n[disagg] interrupted: saved {path}; continue with --resume {log_dir / LAST}", file=sys.stderr)
-    raise
-  finally:
-    bar.close()
-    if writer is not None:
-      writer.close()
-    _close(envs)
-    signals.restore()
+
+  def after_step(stats: dict, writer) -> None:
+    for key, values in recent.items():
+      if key in stats:
+        values.append(stats[key])
+
+  def postfix(stats: dict) -> dict:
+    return {"steps/s": f"{stats['perf/env_steps_per_s']:.0f}", "action": f"{stats['distill/action_loss']:.4f}",
+            "pos_cm": f"{stats['distill/object_pos_error_cm']:.1f}",
+            "teacher_p": f"{stats['distill/teacher_prob']:.2f}"}
+
+  def summary(wall_s: float) -> tuple[dict, str]:
+    return {"iterations": distiller.iteration, "wall_s": wall_s,
+            "env_steps": distiller.iteration * distiller.cfg.horizon * distiller.total_envs,
+            **{key.replace("/", "_").removeprefix("distill_"): sum(v) / len(v) if v else None
+               for key, v in recent.items()}}, ""
+
+  loop = Loop(step=distiller.iterate, postfix=postfix, summary=summary, after_step=after_step, what="student checkpoint")
+  run_iterations(distiller, envs, loop, iterations=cfg.iterations, desc=f"distill {cfg.task}",
+                 log_dir=Path(cfg.log_dir), save_interval=distiller.cfg.save_interval, is_main=is_main, rank=rank,
+                 started=started)
   return distiller

@@ -2,36 +2,20 @@
 
 from __future__ import annotations
 
-import json
-import sys
 import time
 from collections import deque
 from pathlib import Path
 
 import torch
 from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
 from disagg.config import TrainCfg
 from disagg.envs.factory import make_env_group
-from disagg.envs.spec import EnvGroupError
 from disagg.eval.play import resolve_device
-from disagg.rl.faults import PeerFault, StopSignals
 from disagg.rl.learner import Learner
 from disagg.rl.models import ModelCfg, Policy
 from disagg.rl.rollout_stats import object_table_markdown
-
-LAST = "last.pt"
-"""The checkpoint always holding the newest state of a run."""
-SUMMARY = "summary.json"
-"""The end-of-run figures (ADR Inc., full ADR, success rate, env steps, wall time), in the log dir."""
-
-
-def _save(learner: Learner, log_dir: Path) -> Path:
-  path = log_dir / f"model_{learner.iteration}.pt"
-  learner.save(path)
-  learner.save(log_dir / LAST)
-  return path
+from disagg.rl.run_loop import Loop, run_iterations
 
 
 def _log_object_table(learner: Learner, writer: SummaryWriter | None) -> None:
@@ -45,25 +29,6 @@ def _log_object_table(learner: Learner, writer: SummaryWriter | None) -> None:
   rates = [s / n for n, s in zip(ended, held) if n]
   if rates:
     writer.add_histogram("success/per_object_rate", torch.tensor(rates), step)
-
-
-def _stop_save(learner: Learner, log_dir: Path, is_main: bool, rank: int) -> Path:
-  """The checkpoint of a run that stops early: the main learner's as usual, every other learner's in its
-  own file (last_rank<r>.pt), so that none is lost and none overwrites another."""
-  if is_main:
-    return _save(learner, log_dir)
-  log_dir.mkdir(parents=True, exist_ok=True)
-  path = log_dir / f"last_rank{rank}.pt"
-  learner.save(path)
-  return path
-
-
-def _close(envs) -> None:
-  """Stop the env group (remote sims exit cleanly); after a fault it may fail, which changes nothing."""
-  try:
-    envs.close()
-  except Exception as err:
-    print(f"[disagg] closing the envs failed: {type(err).__name__}: {err}", file=sys.stderr)
 
 
 def run_summary(learner: Learner, recent_sr: list[float], wall_s: float) -> dict:
@@ -84,15 +49,6 @@ def summary_line(summary: dict) -> str:
           f"{'yes' if summary['full_adr'] else 'no'}, SR {'-' if sr is None else f'{sr:.3f}'} (last "
           f"{summary['success_rate_iterations']} iterations), {summary['env_steps']:,} env steps, "
           f"{summary['wall_s']:.1f} s")
-
-
-def write_json(obj: dict, path: Path) -> None:
-  path.parent.mkdir(parents=True, exist_ok=True)
-  path.write_text(json.dumps(obj, indent=2) + "\n")
-
-
-class TrainingFault(RuntimeError):
-  """Training stopped because its env group failed; a checkpoint was written first."""
 
 
 def check_train_cfg(cfg: TrainCfg):
@@ -123,57 +79,28 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
   if cfg.resume is not None:
     learner.load(cfg.resume)
     print(f"[disagg] resumed {cfg.resume} at iteration {learner.iteration}")
-  log_dir = Path(cfg.log_dir)
-  writer = None
-  if is_main:
-    log_dir.mkdir(parents=True, exist_ok=True)
-    writer = SummaryWriter(log_dir=str(log_dir))
-  bar = tqdm(total=cfg.iterations, initial=learner.iteration, desc=f"train {cfg.task}", unit="it",
-             dynamic_ncols=True, disable=not is_main)
-  signals = StopSignals().install()  # SIGTERM (torchrun, schedulers) stops like Ctrl-C
   recent_sr = deque(maxlen=learner.cfg.adr.summary_iterations)
-  try:
-    while learner.iteration < cfg.iterations:
-      try:
-        stats = learner.iterate(cfg.iterations)
-      except (EnvGroupError, PeerFault) as err:
-        with signals.held(raise_after=False):
-          path = _stop_save(learner, log_dir, is_main, rank)
-        raise TrainingFault(f"{err}; saved {path} (resume with --resume {log_dir / LAST})") from err
-      if "success/instant" in stats:
-        recent_sr.append(stats["success/instant"])
-      if writer is not None:
-        for key, value in stats.items():
-          writer.add_scalar(key, value, learner.iteration)
-      interval = cfg.learner.object_table_interval
-      if interval and learner.envs.spec.num_objects > 0 and learner.iteration % interval == 0:
-        _log_object_table(learner, writer)
-      bar.update(1)
-      ended = "episode/return" in stats  # no episode may have ended yet in this rollout
-      bar.set_postfix({"steps/s": f"{stats['perf/env_steps_per_s']:.0f}",
-                       "return": f"{stats['episode/return']:.2f}" if ended else "-",
-                       "success": f"{stats['episode/success']:.2f}" if ended else "-"})
-      if is_main and learner.iteration % cfg.learner.save_interval == 0:
-        with signals.held():
-          _save(learner, log_dir)
-    if is_main:
-      with signals.held():
-        path = _save(learner, log_dir)
-      print(f"[disagg] {learner.iteration} iterations; checkpoint {path}")
-      summary = run_summary(learner, list(recent_sr), time.perf_counter() - started)
-      write_json(summary, log_dir / SUMMARY)
-      print(f"[disagg] {summary_line(summary)}; wrote {log_dir / SUMMARY}")
-  except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (faults.Interrupted)
-    with signals.held(raise_after=False):
-      path = _stop_save(learner, log_dir, is_main, rank)
-    print(f"\n[disagg] interrupted: saved {path}; continue with --resume {log_dir / LAST}", file=sys.stderr)
-    raise
-  finally:
-    bar.close()
-    if writer is not None:
-      writer.close()
-    _close(envs)
-    signals.restore()
+  interval = cfg.learner.object_table_interval
+
+  def after_step(stats: dict, writer) -> None:
+    if "success/instant" in stats:
+      recent_sr.append(stats["success/instant"])
+    if interval and learner.envs.spec.num_objects > 0 and learner.iteration % interval == 0:
+      _log_object_table(learner, writer)
+
+  def postfix(stats: dict) -> dict:
+    ended = "episode/return" in stats  # no episode may have ended yet in this rollout
+    return {"steps/s": f"{stats['perf/env_steps_per_s']:.0f}",
+            "return": f"{stats['episode/return']:.2f}" if ended else "-",
+            "success": f"{stats['episode/success']:.2f}" if ended else "-"}
+
+  def summary(wall_s: float) -> tuple[dict, str]:
+    figures = run_summary(learner, list(recent_sr), wall_s)
+    return figures, f"{summary_line(figures)}; "
+
+  loop = Loop(step=lambda: learner.iterate(cfg.iterations), postfix=postfix, summary=summary, after_step=after_step)
+  run_iterations(learner, envs, loop, iterations=cfg.iterations, desc=f"train {cfg.task}", log_dir=Path(cfg.log_dir),
+                 save_interval=cfg.learner.save_interval, is_main=is_main, rank=rank, started=started)
   return learner
 
 
