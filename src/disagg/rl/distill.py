@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from disagg.envs.spec import EnvGroup
-from disagg.rl.learner import _on, _rng_state, _set_rng_state, atomic_save
+from disagg.rl.learner import _on, _rng_state, atomic_save, read_resume, restore_rng
 from disagg.rl.rollout_stats import RolloutStats
 from disagg.rl.student import STUDENT_KIND, Student, StudentCfg, default_student_groups
 from disagg.rl.distill_storage import DistillStorage
@@ -301,19 +301,10 @@ class Distiller:
     atomic_save(self.state_dict(), path)
 
   def load(self, path: Path) -> None:
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(state, dict) or state.get("kind") != STUDENT_KIND:
-      raise ValueError(f"--resume {path}: not a student checkpoint (a `disagg distill` run writes them)")
-    if state.get("version") != CHECKPOINT_VERSION:
-      raise ValueError(f"--resume {path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
-    if state["spec"] != self.envs.spec.to_dict():
-      raise ValueError(f"--resume {path}: the checkpoint's env spec differs from this run's "
-                       f"(num_envs, observation groups or actions)")
+    state = read_resume(path, self.envs.spec, versions=(CHECKPOINT_VERSION,), kind=STUDENT_KIND)
     self.student.load_state_dict(state["student"])
     self.optimizer.load_state_dict(state["optimizer"])
-    _set_rng_state(state["rng"], self.generator)
-    self.shuffle_generator.set_state(state["shuffle_rng"])
-    self.iteration = state["iteration"]
+    self.iteration = restore_rng(state, self.generator, self.shuffle_generator)
     # Env state and rollout carry belong to one process's envs: restored for a single learner only.
     if state["env"] is not None and hasattr(self.envs, "load_state_dict") and self.collective is None:
       self.envs.load_state_dict(state["env"])

@@ -109,6 +109,29 @@ def _set_rng_state(state: dict, generator: torch.Generator) -> None:
     torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def read_resume(path: Path, spec, versions: tuple[int, ...], kind: str | None = None) -> dict:
+  """A checkpoint to resume from, read onto the CPU whatever the learner's device (the RNG states must stay
+  CPU byte tensors: set_rng_state and Generator.set_state take no others; load_state_dict moves the rest);
+  refused unless it is of `kind` (None: a `disagg train` one), of one of `versions` and of this env spec."""
+  state = torch.load(path, map_location="cpu", weights_only=False)
+  if not isinstance(state, dict) or state.get("kind") != kind:
+    made_by = "a `disagg distill` run" if kind else "a `disagg train` run"
+    raise ValueError(f"--resume {path}: not a {kind or 'training'} checkpoint ({made_by} writes them)")
+  if state.get("version") not in versions:
+    raise ValueError(f"--resume {path}: checkpoint version {state.get('version')}, expected {versions[-1]}")
+  if state["spec"] != spec.to_dict():
+    raise ValueError(f"--resume {path}: the checkpoint's env spec differs from this run's "
+                     f"(num_envs, observation groups or actions)")
+  return state
+
+
+def restore_rng(state: dict, generator: torch.Generator, shuffle_generator: torch.Generator) -> int:
+  """Every random stream as the checkpoint left it; returns its iteration."""
+  _set_rng_state(state["rng"], generator)
+  shuffle_generator.set_state(state["shuffle_rng"])
+  return state["iteration"]
+
+
 class Learner:
   """Owns the policy, the storage and PPO; drives an env group."""
 
@@ -294,19 +317,10 @@ class Learner:
     atomic_save(self.state_dict(), path)
 
   def load(self, path: Path) -> None:
-    # Read onto the CPU whatever this learner's device: the RNG states must stay CPU byte tensors
-    # (set_rng_state and Generator.set_state take no others); load_state_dict moves the rest.
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if state.get("version") not in (1, CHECKPOINT_VERSION):
-      raise ValueError(f"--resume {path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
-    if state["spec"] != self.envs.spec.to_dict():
-      raise ValueError(f"--resume {path}: the checkpoint's env spec differs from this run's "
-                       f"(num_envs, observation groups or actions)")
+    state = read_resume(path, self.envs.spec, versions=(1, CHECKPOINT_VERSION))
     self.policy.load_state_dict(state["policy"])
     self.ppo.load_state_dict(state["ppo"])
-    _set_rng_state(state["rng"], self.generator)
-    self.shuffle_generator.set_state(state["shuffle_rng"])
-    self.iteration = state["iteration"]
+    self.iteration = restore_rng(state, self.generator, self.shuffle_generator)
     # Env state and rollout carry belong to one process's envs: restored for a single learner only.
     if state["env"] is not None and hasattr(self.envs, "load_state_dict") and self.collective is None:
       self.envs.load_state_dict(state["env"])
