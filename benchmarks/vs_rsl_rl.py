@@ -24,6 +24,8 @@ from dataclasses import asdict
 import torch
 
 TASK = "Mjlab-Cartpole-Swingup"
+RSL_RL_LR_BOUNDS = (1e-5, 1e-2)
+"""The adaptive learning rate's bounds, hard-coded in rsl_rl's PPO.update (ours default to rl_games' 1e-6, 1e-2)."""
 
 
 def _env(num_envs: int, seed: int, device: str):
@@ -89,6 +91,7 @@ def run_disagg(args, seed: int, defaults: bool = False) -> tuple[float, float]:
                  num_minibatches=alg.num_mini_batches, clip=alg.clip_param, gamma=alg.gamma, lam=alg.lam,
                  entropy_coef=alg.entropy_coef, value_coef=2.0 * alg.value_loss_coef, bounds_coef=0.0,
                  learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm,
+                 lr_min=RSL_RL_LR_BOUNDS[0], lr_max=RSL_RL_LR_BOUNDS[1],
                  clip_actions=ref.clip_actions or 0.0, clip_grad_per_network=args.clip_grad_per_network,
                  normalize_value=False)  # rsl_rl learns raw values (and clips them by clip_param)
   dist = ref.actor.distribution_cfg or {}
