@@ -147,8 +147,8 @@ def test_time_outs_bootstrap_unless_also_terminated():
 
 @pytest.mark.parametrize("every_step, warm_start", [(True, False), (False, True), (False, False)])
 def test_normalizer_statistics_hold_what_the_rollout_received_before_the_update(monkeypatch, every_step, warm_start):
-  """Every step (rsl_rl's process_env_step, our default) the statistics take that step's observations; once
-  per rollout they take the stored rollout after it; a warm start adds the reset observations first."""
+  """Every step (as rsl_rl's process_env_step, our default) the statistics take the observations just acted
+  on; once per rollout they take the stored rollout after it; a warm start adds the reset observations first."""
   learner = _scripted_learner(model=dict(obs_norm_every_step=every_step, obs_norm_warm_start=warm_start))
   norm = learner.policy.norms["proprio"]
   reset = torch.arange(3.0)  # the reset observations 0, 1, 2
@@ -168,7 +168,7 @@ def test_normalizer_statistics_hold_what_the_rollout_received_before_the_update(
   monkeypatch.setattr(learner.policy, "act", acting)
   learner.iterate(1)
   steps = torch.arange(3.0) + 10 * torch.arange(5.0)[:, None]  # what the env returned at steps 0 (reset) .. 4
-  folded = steps[1:] if every_step else steps[:4]  # received one by one, or the storage's steps 0..3
+  folded = steps[:4]  # the steps acted on, 0..3: one by one after acting, or all after the rollout
   folded = torch.cat([reset, folded.flatten()]) if warm_start else folded.flatten()
   assert seen["count"] == len(folded)
   assert seen["mean"] == pytest.approx(folded.mean().item())

@@ -191,6 +191,13 @@ class Learner:
     noise = torch.randn((self.total_envs, action_dim), generator=self.generator, device=self.device)
     return noise[self.env_offset:self.env_offset + n]
 
+  def _fold_in(self, phases: list[dict[str, torch.Tensor]]) -> None:
+    """The observations every phase just acted on, into the normalizers as one batch: pipelined or not,
+    each step's statistics are then the same (up to the summation order)."""
+    shapes = {g: self.envs.spec.group(g).shape for g in self.policy.norms}
+    batch = {g: torch.cat([obs[g].reshape(-1, *shape) for obs in phases]) for g, shape in shapes.items()}
+    self.policy.update_normalizers(batch, self._reduce())
+
   def _reduce(self):
     return self.collective.sum if self.collective is not None else None
 
@@ -227,8 +234,6 @@ class Learner:
           storage.put(full, new, p, dim=1)
       pending[p] = None
       self.obs[p] = batch.obs
-      if self.cfg.model.obs_norm_every_step:
-        self.policy.update_normalizers(batch.obs, self._reduce())
       storage.put(self.starts, done, p)
       self.stats.add(_on(batch, self.device), done)
 
@@ -248,6 +253,8 @@ class Learner:
         sent = actions.clamp(-cfg.clip_actions, cfg.clip_actions) if cfg.clip_actions > 0 else actions
         envs.send(sent, p)
         pending[p] = next_state
+      if self.cfg.model.obs_norm_every_step:
+        self._fold_in(self.obs)
     for p in range(phases):
       outcome(cfg.horizon - 1, p)
     next_value = torch.empty(n, device=self.device)

@@ -65,9 +65,10 @@ class ModelCfg:
   obs_eps: float = 1e-2
   """Added to the running std (rsl_rl's floor for near-constant inputs)."""
   obs_norm_every_step: bool = True
-  """Fold every received step's observations into the statistics as it arrives (rsl_rl's
-  `process_env_step`), so the rollout acts on statistics that follow the states it reaches; False folds the
-  whole rollout in once, after it, before the update."""
+  """Fold each step's observations into the statistics once every env has acted on them, so the rollout
+  acts on statistics that follow the states it reaches (rsl_rl's `process_env_step` folds them in just
+  before acting on them, one step earlier; folding in after acting keeps pipelined sims equal to one
+  process); False folds the whole rollout in once, after it, before the update."""
   obs_norm_warm_start: bool = False
   """Start the statistics from the reset observations; rsl_rl starts from identity (mean 0, std 1). Reset
   states are often nearly constant (a cartpole's velocities: std ~0.006), so a warm start amplifies the
