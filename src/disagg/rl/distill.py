@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from disagg.envs.spec import EnvGroup
-from disagg.rl.learner import _on, _rng_state, atomic_save, read_resume, restore_rng
+from disagg.rl.learner import _on, _rng_state, atomic_save, perf_stats, read_resume, restore_rng
 from disagg.rl.rollout_stats import RolloutStats
 from disagg.rl.student import STUDENT_KIND, Student, StudentCfg, default_student_groups
 from disagg.rl.distill_storage import DistillStorage
@@ -269,18 +269,7 @@ class Distiller:
     self.student.update_normalizers(self.storage.obs, self._reduce())
     stats |= self.update()
     self.iteration += 1
-    elapsed = time.perf_counter() - start
-    steps = self.cfg.horizon * self.envs.spec.num_envs
-    stats |= {"perf/env_steps": float(self.iteration * self.cfg.horizon * self.total_envs),
-              "perf/env_steps_per_s": steps / elapsed, "perf/collect_s": collect, "perf/update_s": elapsed - collect,
-              "perf/storage_bytes": float(self.storage.nbytes()), "perf/learner_memory_bytes": float(self.memory_bytes())}
-    return stats
-
-  def memory_bytes(self) -> int:
-    """Peak device memory on a GPU; on CPU the buffer."""
-    if self.device.type == "cuda":
-      return torch.cuda.max_memory_allocated(self.device)
-    return self.storage.nbytes()
+    return stats | perf_stats(self, self.cfg.horizon, start, collect)
 
   # Checkpoints: a student checkpoint (`load_student` rebuilds its network from it alone).
 

@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from disagg.envs.spec import EnvSpec
-from disagg.rl.learner import CHECKPOINT_VERSION
+from disagg.rl.learner import CHECKPOINT_VERSION, read_checkpoint_file
 from disagg.rl.models import ModelCfg, Policy, State
 
 FILES = {"onnx": "actor.onnx", "torchscript": "actor.pt"}
@@ -101,13 +101,7 @@ LOADERS = {"policy": _policy, "student": _student}
 def load_exportable(path: Path) -> Exportable:
   """The model of a checkpoint file, on the CPU, or a ValueError that names --checkpoint and why not."""
   path = Path(path)
-  if not path.is_file():
-    raise ValueError(f"--checkpoint {path}: no such checkpoint")
-  try:
-    state = torch.load(path, map_location="cpu", weights_only=False)
-  except Exception as err:  # a file that is not a torch pickle fails in many ways (pickle, zip, EOF, ...)
-    raise ValueError(f"--checkpoint {path}: not a checkpoint ({type(err).__name__}: "
-                     f"{str(err).splitlines()[0] if str(err) else 'unreadable'})") from err
+  state = read_checkpoint_file(path, "--checkpoint")
   if not isinstance(state, dict):
     raise ValueError(f"--checkpoint {path}: not a checkpoint (it holds a {type(state).__name__}, not a dict)")
   kind = state.get("kind", "policy")

@@ -109,6 +109,35 @@ def _set_rng_state(state: dict, generator: torch.Generator) -> None:
     torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def memory_bytes(device: torch.device, storage) -> int:
+  """Peak device memory on a GPU; on CPU the storage (process memory also holds the simulator)."""
+  if device.type == "cuda":
+    return torch.cuda.max_memory_allocated(device)
+  return storage.nbytes()
+
+
+def perf_stats(runner, horizon: int, start: float, collect: float) -> dict[str, float]:
+  """An iteration's perf/ scalars; `start` is its perf_counter start, `collect` its rollout seconds.
+  perf/env_steps counts every learner's env steps since the run's first iteration (`disagg plot`'s x axis)."""
+  elapsed = time.perf_counter() - start
+  return {"perf/env_steps": float(runner.iteration * horizon * runner.total_envs),
+          "perf/env_steps_per_s": horizon * runner.envs.spec.num_envs / elapsed, "perf/collect_s": collect,
+          "perf/update_s": elapsed - collect, "perf/storage_bytes": float(runner.storage.nbytes()),
+          "perf/learner_memory_bytes": float(memory_bytes(runner.device, runner.storage))}
+
+
+def read_checkpoint_file(path: Path, flag: str):
+  """torch.load of a checkpoint file onto the CPU, or a ValueError naming `flag` and why not."""
+  path = Path(path)
+  if not path.is_file():
+    raise ValueError(f"{flag} {path}: no such checkpoint")
+  try:
+    return torch.load(path, map_location="cpu", weights_only=False)
+  except Exception as err:  # a file that is not a torch pickle fails in many ways (pickle, zip, EOF, ...)
+    raise ValueError(f"{flag} {path}: not a checkpoint ({type(err).__name__}: "
+                     f"{str(err).splitlines()[0][:200] if str(err) else 'unreadable'})") from err
+
+
 def read_resume(path: Path, spec, versions: tuple[int, ...], kind: str | None = None) -> dict:
   """A checkpoint to resume from, read onto the CPU whatever the learner's device (the RNG states must stay
   CPU byte tensors: set_rng_state and Generator.set_state take no others; load_state_dict moves the rest);
@@ -282,13 +311,7 @@ class Learner:
       self.policy.update_normalizers(self.storage.obs, self._reduce())
     stats |= self.ppo.update(self.storage, self.shuffle_generator)
     self.iteration += 1
-    elapsed = time.perf_counter() - start
-    steps = self.cfg.ppo.horizon * self.envs.spec.num_envs
-    # perf/env_steps: every learner's env steps since the run's first iteration (the x axis of `disagg plot`)
-    stats |= {"perf/env_steps": float(self.iteration * self.cfg.ppo.horizon * self.total_envs),
-              "perf/env_steps_per_s": steps / elapsed, "perf/collect_s": collect, "perf/update_s": elapsed - collect,
-              "perf/storage_bytes": float(self.storage.nbytes()), "perf/learner_memory_bytes": float(self.memory_bytes())}
-    return stats
+    return stats | perf_stats(self, self.cfg.ppo.horizon, start, collect)
 
   def _adr_step(self, stats: dict[str, float]) -> dict[str, float]:
     """Apply the ADR rule to this rollout's (all learners') statistics; a new level goes to the envs now,
@@ -298,12 +321,6 @@ class Learner:
     if self.adr.update(stats.get("success/instant"), stats.get("episode/count", 0.0)):
       self.envs.set_adr_level(self.adr.level, self.adr.increments)
     return {"adr/level": self.adr.progress, "adr/increments": float(self.adr.level)}
-
-  def memory_bytes(self) -> int:
-    """Peak device memory on a GPU; on CPU the storage (process memory also holds the simulator)."""
-    if self.device.type == "cuda":
-      return torch.cuda.max_memory_allocated(self.device)
-    return self.storage.nbytes()
 
   # Checkpoints.
 

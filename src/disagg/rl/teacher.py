@@ -6,9 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
 from disagg.envs.spec import EnvSpec
+from disagg.rl.learner import read_checkpoint_file
 from disagg.rl.models import ModelCfg, Policy
 from disagg.rl.student import STUDENT_KIND
 
@@ -36,12 +35,7 @@ class Teacher:
 def read_checkpoint(path: Path) -> dict:
   """A `disagg train` checkpoint's contents; anything else is refused naming --teacher."""
   path = Path(path)
-  if not path.is_file():
-    raise ValueError(f"--teacher {path}: no such file")
-  try:
-    state = torch.load(path, map_location="cpu", weights_only=False)
-  except Exception as err:
-    raise ValueError(f"--teacher {path}: not a checkpoint ({type(err).__name__}: {str(err).splitlines()[0][:200]})") from err
+  state = read_checkpoint_file(path, "--teacher")
   if isinstance(state, dict) and state.get("kind") == STUDENT_KIND:
     raise ValueError(f"--teacher {path}: a student checkpoint; a teacher is a `disagg train` checkpoint")
   missing = [k for k in _TRAIN_KEYS if not isinstance(state, dict) or k not in state]
