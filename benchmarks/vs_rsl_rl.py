@@ -19,7 +19,7 @@ import platform
 import statistics
 import tempfile
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import torch
 
@@ -75,32 +75,41 @@ def run_rsl_rl(args, seed: int) -> tuple[float, float]:
   return ret, per_iteration
 
 
-def run_disagg(args, seed: int, defaults: bool = False) -> tuple[float, float]:
-  """disagg's PPO with mjlab's cartpole settings, or (`defaults`) with its own but for the horizon."""
+def mjlab_learner_cfg(horizon: int, normalize_obs: bool, clip_grad_per_network: bool = True,
+                      obs_norm_schedule: str = "auto", obs_norm_warm_start: bool = False):
+  """Our LearnerCfg with the PPO settings and networks of mjlab's cartpole rsl_rl config, where both have them:
+  actions unclipped, raw unnormalized values (clipped by clip_param), the std itself learned."""
   from mjlab.tasks.registry import load_rl_cfg
 
-  from disagg.envs.factory import make_env_group
-  from disagg.rl import Learner, LearnerCfg, ModelCfg, PPOCfg
+  from disagg.rl import LearnerCfg, ModelCfg, PPOCfg
 
   ref = load_rl_cfg(TASK)
-  alg, hidden = ref.algorithm, tuple(ref.actor.hidden_dims)
-  if defaults:
-    ppo = PPOCfg(horizon=args.horizon, seq_len=args.horizon)
-  else:
-    ppo = PPOCfg(horizon=args.horizon, seq_len=args.horizon, epochs=alg.num_learning_epochs,
-                 num_minibatches=alg.num_mini_batches, clip=alg.clip_param, gamma=alg.gamma, lam=alg.lam,
-                 entropy_coef=alg.entropy_coef, value_coef=2.0 * alg.value_loss_coef, bounds_coef=0.0,
-                 learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm,
-                 lr_min=RSL_RL_LR_BOUNDS[0], lr_max=RSL_RL_LR_BOUNDS[1],
-                 clip_actions=ref.clip_actions or 0.0, clip_grad_per_network=args.clip_grad_per_network,
-                 normalize_value=False)  # rsl_rl learns raw values (and clips them by clip_param)
+  alg = ref.algorithm
+  ppo = PPOCfg(horizon=horizon, seq_len=horizon, epochs=alg.num_learning_epochs,
+               num_minibatches=alg.num_mini_batches, clip=alg.clip_param, gamma=alg.gamma, lam=alg.lam,
+               entropy_coef=alg.entropy_coef, value_coef=2.0 * alg.value_loss_coef, bounds_coef=0.0,
+               learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm,
+               lr_min=RSL_RL_LR_BOUNDS[0], lr_max=RSL_RL_LR_BOUNDS[1], clip_actions=ref.clip_actions or 0.0,
+               clip_grad_per_network=clip_grad_per_network, normalize_value=False)
   dist = ref.actor.distribution_cfg or {}
-  model = ModelCfg(actor_rnn_hidden=0, actor_mlp=hidden, critic_rnn_hidden=0, critic_mlp=tuple(ref.critic.hidden_dims),
-                   init_log_std=math.log(dist.get("init_std", 1.0)), normalize_obs=args.normalize_obs,
-                   std_type="log" if defaults else dist.get("std_type", "scalar"),  # rsl_rl learns the std itself
-                   obs_norm_every_step=args.obs_norm_every_step, obs_norm_warm_start=args.obs_norm_warm_start)
+  model = ModelCfg(actor_rnn_hidden=0, actor_mlp=tuple(ref.actor.hidden_dims), critic_rnn_hidden=0,
+                   critic_mlp=tuple(ref.critic.hidden_dims), init_log_std=math.log(dist.get("init_std", 1.0)),
+                   normalize_obs=normalize_obs, std_type=dist.get("std_type", "scalar"),
+                   obs_norm_schedule=obs_norm_schedule, obs_norm_warm_start=obs_norm_warm_start)
+  return LearnerCfg(ppo=ppo, model=model)
+
+
+def run_disagg(args, seed: int, defaults: bool = False) -> tuple[float, float]:
+  """disagg's PPO with mjlab's cartpole settings, or (`defaults`) with its own but for the horizon."""
+  from disagg.envs.factory import make_env_group
+  from disagg.rl import Learner, LearnerCfg, PPOCfg
+
+  cfg = mjlab_learner_cfg(args.horizon, args.normalize_obs, args.clip_grad_per_network, args.obs_norm_schedule,
+                          args.obs_norm_warm_start)
+  if defaults:  # our PPO defaults and a learned log-std, on mjlab's networks
+    cfg = LearnerCfg(ppo=PPOCfg(horizon=args.horizon, seq_len=args.horizon), model=replace(cfg.model, std_type="log"))
   envs = make_env_group(TASK, args.num_envs, args.device, seed)
-  learner = Learner(envs, LearnerCfg(ppo=ppo, model=model), args.device, seed=seed)
+  learner = Learner(envs, cfg, args.device, seed=seed)
   start = time.perf_counter()
   for _ in range(args.iterations):
     learner.iterate(args.iterations)
@@ -125,8 +134,9 @@ def main() -> None:
   parser.add_argument("--device", default="cpu")
   parser.add_argument("--normalize-obs", action=argparse.BooleanOptionalAction, default=False,
                       help="running mean / std observation normalization in every learner (mjlab's config: off)")
-  parser.add_argument("--obs-norm-every-step", action=argparse.BooleanOptionalAction,
-                      default=ModelCfg.obs_norm_every_step, help="disagg: fold each step into the statistics (rsl_rl)")
+  parser.add_argument("--obs-norm-schedule", default=ModelCfg.obs_norm_schedule,
+                      choices=["auto", "before_act", "after_act", "rollout"],
+                      help="disagg: when observations enter the statistics (auto here: before_act, as rsl_rl)")
   parser.add_argument("--obs-norm-warm-start", action=argparse.BooleanOptionalAction,
                       default=ModelCfg.obs_norm_warm_start, help="disagg: start the statistics from the reset states")
   parser.add_argument("--clip-grad-per-network", action=argparse.BooleanOptionalAction, default=True,
@@ -149,7 +159,7 @@ def main() -> None:
   print(f"\n{TASK} on {args.device} ({platform.machine()}, {os.cpu_count()} cores): {args.num_envs} envs x "
         f"{args.horizon} steps x {args.iterations} iterations = {budget:,} env steps, seeds {args.seeds}, "
         f"observation normalization {'on' if args.normalize_obs else 'off'}"
-        + (f" (disagg: every step {args.obs_norm_every_step}, warm start {args.obs_norm_warm_start})"
+        + (f" (disagg: schedule {args.obs_norm_schedule}, warm start {args.obs_norm_warm_start})"
            if args.normalize_obs else ""))
   print("| learner | final return (mean +- std over seeds) | per seed | s / iteration |")
   print("|---|---|---|---|")

@@ -56,12 +56,15 @@ def test_two_simulators_match_one_process_bitwise(tmp_path, one_process):
 
 def test_pipelined_simulators_learn_the_same_as_one_process(tmp_path, one_process):
   """--pipeline 2: each sim steps its envs in two halves, the learner infers phase by phase; the learning is
-  the same (same noise, same storage slots), up to the floating-point effect of half-size forward batches."""
-  split = disagg("train", *TOY, "--sims", "2", "--pipeline", "2", "--num-envs", "4", "--iterations", "3",
+  the same (same noise, same storage slots), up to the floating-point effect of half-size forward batches,
+  when both fold observations into the normalizers after acting (auto's choice for a pipeline; one process
+  would fold them in before acting)."""
+  after = ("--learner.model.obs-norm-schedule", "after_act")
+  split = disagg("train", *TOY, *after, "--sims", "2", "--pipeline", "2", "--num-envs", "4", "--iterations", "3",
                  "--log-dir", str(tmp_path / "p"))
   assert split.returncode == 0, split.stderr[-3000:]
   assert "(2 x 2, pipelined)" in split.stdout
-  assert_close_params(params(tmp_path / "p" / "last.pt"), one_process())
+  assert_close_params(params(tmp_path / "p" / "last.pt"), one_process(*after))
   assert torch.load(tmp_path / "p" / "last.pt", weights_only=False)["iteration"] == 3
 
 
@@ -70,6 +73,9 @@ def test_pipeline_needs_simulators_and_divisible_envs():
   assert colocated.returncode == 2 and "--pipeline 2: needs simulator ranks" in colocated.stderr
   odd = disagg("train", *TOY, "--sims", "2", "--pipeline", "2", "--num-envs", "5", "--iterations", "1")
   assert odd.returncode == 2 and "--num-envs 5 with --pipeline 2" in odd.stderr
+  before = disagg("train", *TOY, "--sims", "2", "--pipeline", "2", "--num-envs", "4", "--iterations", "1",
+                  "--learner.model.obs-norm-schedule", "before_act")
+  assert before.returncode == 2 and "obs-norm-schedule before_act with --pipeline 2" in before.stderr
 
 
 def test_data_parallel_matches_one_process_within_allreduce_tolerance(tmp_path, one_process):

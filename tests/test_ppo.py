@@ -20,7 +20,7 @@ def test_first_epoch_minibatches_reproduce_the_rollout_log_probs():
   ppo = PPOCfg(horizon=12, seq_len=4, num_minibatches=3)
   # Statistics folded in once per rollout, after it: the rollout acts on the statistics the update replays with.
   # (Folded in every step, as rsl_rl and our default, they move under the rollout, as they do for rsl_rl.)
-  model = small_model(actor_rnn_layers=2, obs_norm_every_step=False)
+  model = small_model(actor_rnn_layers=2, obs_norm_schedule="rollout")
   learner = Learner(envs, LearnerCfg(ppo=ppo, model=model), "cpu", seed=0)
   learner.rollout()
   learner.rollout()  # the second rollout starts mid-episode with a non-zero carried state
@@ -145,11 +145,13 @@ def test_time_outs_bootstrap_unless_also_terminated():
   assert storage.dones[2].tolist() == [True, True, True]
 
 
-@pytest.mark.parametrize("every_step, warm_start", [(True, False), (False, True), (False, False)])
-def test_normalizer_statistics_hold_what_the_rollout_received_before_the_update(monkeypatch, every_step, warm_start):
-  """Every step (as rsl_rl's process_env_step, our default) the statistics take the observations just acted
-  on; once per rollout they take the stored rollout after it; a warm start adds the reset observations first."""
-  learner = _scripted_learner(model=dict(obs_norm_every_step=every_step, obs_norm_warm_start=warm_start))
+@pytest.mark.parametrize("schedule, warm_start", [("auto", False), ("before_act", True), ("after_act", False),
+                                                   ("rollout", True), ("rollout", False)])
+def test_normalizer_statistics_hold_what_the_rollout_received_before_the_update(monkeypatch, schedule, warm_start):
+  """before_act (auto with one phase; rsl_rl's process_env_step) folds in each received step just before acting
+  on it, the step after the rollout included and the reset observations never; after_act folds in the steps
+  acted on, each after acting; rollout folds in the stored rollout after it; a warm start adds the reset first."""
+  learner = _scripted_learner(model=dict(obs_norm_schedule=schedule, obs_norm_warm_start=warm_start))
   norm = learner.policy.norms["proprio"]
   reset = torch.arange(3.0)  # the reset observations 0, 1, 2
   assert norm.count.item() == (3 if warm_start else 0)
@@ -168,13 +170,27 @@ def test_normalizer_statistics_hold_what_the_rollout_received_before_the_update(
   monkeypatch.setattr(learner.policy, "act", acting)
   learner.iterate(1)
   steps = torch.arange(3.0) + 10 * torch.arange(5.0)[:, None]  # what the env returned at steps 0 (reset) .. 4
-  folded = steps[:4]  # the steps acted on, 0..3: one by one after acting, or all after the rollout
+  folded = steps[1:] if schedule in ("auto", "before_act") else steps[:4]  # received after steps, or acted on
   folded = torch.cat([reset, folded.flatten()]) if warm_start else folded.flatten()
   assert seen["count"] == len(folded)
   assert seen["mean"] == pytest.approx(folded.mean().item())
   assert seen["var"] == pytest.approx(folded.var(unbiased=False).item())
-  # The rollout acted on statistics that grew step by step, or on one set throughout.
-  assert during[:4] == ([0, 3, 6, 9] if every_step else [3.0 if warm_start else 0.0] * 4)
+  # The rollout's 4 steps and the bootstrap value acted on statistics that grew step by step, or on one set.
+  start = 3.0 if warm_start else 0.0
+  if schedule == "rollout":
+    assert during == [start] * 5
+  elif schedule == "after_act":
+    assert during == [0, 3, 6, 9, 12]
+  else:  # before acting on step k the statistics hold steps 1..k
+    assert during == [start + 3 * k for k in range(5)]
+
+
+def test_before_act_is_refused_with_a_pipeline_and_auto_picks_per_phases():
+  assert ModelCfg().norm_schedule(1) == "before_act" and ModelCfg().norm_schedule(2) == "after_act"
+  with pytest.raises(ValueError, match="obs-norm-schedule before_act with --pipeline 2.*accepted: auto"):
+    ModelCfg(obs_norm_schedule="before_act").norm_schedule(2)
+  old = ModelCfg.from_dict({"obs_norm_every_step": False, "actor_mlp": [8, 8]})  # a checkpoint's config, older
+  assert old.obs_norm_schedule == "rollout" and old.actor_mlp == (8, 8)
 
 
 def test_kl_of_diagonal_gaussians():

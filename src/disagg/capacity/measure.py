@@ -205,7 +205,7 @@ def run_learner(layout: str, spec: dict, model: dict, envs: int, device: str, ho
                 minibatch_envs: int, method: str = "rss", timed: int = 0, groups=(None, None)) -> dict:
   """This process's measurement of one setting: `envs` envs' storage and a mini-batch of `minibatch_envs`;
   `timed` > 0: also seconds per mini-batch step (with Adam's step) and per inference of all envs."""
-  model_cfg = ModelCfg(**{k: tuple(v) if isinstance(v, list) else v for k, v in model.items()})
+  model_cfg = ModelCfg.from_dict(model)
   probe = LearnerProbe(layout, spec_from_json(spec, envs), model_cfg, horizon, seq_len, device, groups)
   probe.warm_up()
   b = minibatch_envs

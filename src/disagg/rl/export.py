@@ -66,7 +66,7 @@ def _policy(path: Path, state: dict) -> Exportable:
   try:
     spec = EnvSpec.from_dict(state["spec"])
     # bf16 autocast is a training-speed knob: the weights are float32, and the export runs them in float32.
-    cfg = replace(ModelCfg(**state["config"]["model"]), bf16_encoder=False)
+    cfg = replace(ModelCfg.from_dict(state["config"]["model"]), bf16_encoder=False)
     policy = Policy(spec, cfg, tuple(state["groups"]["actor"]), tuple(state["groups"]["critic"]))
     policy.load_state_dict(state["policy"])
   except (KeyError, TypeError, ValueError, RuntimeError) as err:

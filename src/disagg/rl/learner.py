@@ -197,6 +197,7 @@ class Learner:
     self.shuffle_generator = torch.Generator(device=self.device).manual_seed(seed + 1)
     self.stats = RolloutStats(spec.reward_terms, spec.num_objects, self.device)
     self.iteration = 0
+    self.norm_schedule = cfg.model.norm_schedule(envs.phases)
     self.adr = AdrController(cfg.adr)
     if cfg.adr.enabled:
       envs.set_adr_level(self.adr.level, self.adr.increments)
@@ -221,8 +222,8 @@ class Learner:
     return noise[self.env_offset:self.env_offset + n]
 
   def _fold_in(self, phases: list[dict[str, torch.Tensor]]) -> None:
-    """The observations every phase just acted on, into the normalizers as one batch: pipelined or not,
-    each step's statistics are then the same (up to the summation order)."""
+    """Every phase's current observations into the normalizers as one batch (so that, pipelined or not,
+    each step's statistics are the same up to the summation order)."""
     shapes = {g: self.envs.spec.group(g).shape for g in self.policy.norms}
     batch = {g: torch.cat([obs[g].reshape(-1, *shape) for obs in phases]) for g, shape in shapes.items()}
     self.policy.update_normalizers(batch, self._reduce())
@@ -271,6 +272,8 @@ class Learner:
       for p in range(phases):
         if t > 0:
           outcome(t - 1, p)
+          if self.norm_schedule == "before_act":  # one phase: what it acts on now, as rsl_rl
+            self._fold_in(self.obs)
         state, starts = carry(p)
         mean, value_norm, next_state = self.policy.act(self.obs[p], state, starts)
         actions = mean + storage.phase(noise, p).flatten(0, 1) * std
@@ -282,10 +285,12 @@ class Learner:
         sent = actions.clamp(-cfg.clip_actions, cfg.clip_actions) if cfg.clip_actions > 0 else actions
         envs.send(sent, p)
         pending[p] = next_state
-      if self.cfg.model.obs_norm_every_step:
+      if self.norm_schedule == "after_act":
         self._fold_in(self.obs)
     for p in range(phases):
       outcome(cfg.horizon - 1, p)
+    if self.norm_schedule == "before_act":  # the step after the rollout: its value bootstraps the returns, and
+      self._fold_in(self.obs)  # the next rollout's first step acts on it
     next_value = torch.empty(n, device=self.device)
     for p in range(phases):
       _, value_norm, _ = self.policy.act(self.obs[p], *carry(p))
@@ -307,7 +312,7 @@ class Learner:
     collect = time.perf_counter() - start
     stats |= self._adr_step(stats)
     self.ppo.linear_lr(self.iteration, total_iterations)
-    if not self.cfg.model.obs_norm_every_step:  # as rsl_rl, the update normalizes with this rollout's statistics
+    if self.norm_schedule == "rollout":  # the update normalizes with statistics that hold this rollout
       self.policy.update_normalizers(self.storage.obs, self._reduce())
     stats |= self.ppo.update(self.storage, self.shuffle_generator)
     self.iteration += 1

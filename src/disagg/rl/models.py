@@ -64,11 +64,12 @@ class ModelCfg:
   """Normalized observations are clipped to +- this many standard deviations (0: never, as rsl_rl)."""
   obs_eps: float = 1e-2
   """Added to the running std (rsl_rl's floor for near-constant inputs)."""
-  obs_norm_every_step: bool = True
-  """Fold each step's observations into the statistics once every env has acted on them, so the rollout
-  acts on statistics that follow the states it reaches (rsl_rl's `process_env_step` folds them in just
-  before acting on them, one step earlier; folding in after acting keeps pipelined sims equal to one
-  process); False folds the whole rollout in once, after it, before the update."""
+  obs_norm_schedule: Literal["auto", "before_act", "after_act", "rollout"] = "auto"
+  """When observations enter the statistics. 'before_act': each step's, just before the policy acts on them
+  (rsl_rl's `process_env_step`; the reset observations never do); 'after_act': once every phase of a
+  pipelined env group has acted on them (one step later, the same for any number of phases); 'rollout':
+  the stored rollout, once, after it and before the update; 'auto': before_act with one phase, after_act
+  with a pipeline (whose first phase acts before its last phase's observations arrive)."""
   obs_norm_warm_start: bool = False
   """Start the statistics from the reset observations; rsl_rl starts from identity (mean 0, std 1). Reset
   states are often nearly constant (a cartpole's velocities: std ~0.006), so a warm start amplifies the
@@ -86,6 +87,26 @@ class ModelCfg:
   encoder_chunk: int = 256
   """Frames the encoder recomputes at once in backward (0: all of a mini-batch's frames together); only one
   chunk's activations are alive at a time, so they cost a fixed amount instead of growing with the envs."""
+
+  @classmethod
+  def from_dict(cls, d: dict) -> "ModelCfg":
+    """A config as `asdict` wrote it (lists for tuples), also from checkpoints older than `obs_norm_schedule`
+    (their `obs_norm_every_step`: True -> after_act, False -> rollout)."""
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    if "obs_norm_every_step" in d:
+      d["obs_norm_schedule"] = "after_act" if d.pop("obs_norm_every_step") else "rollout"
+    return cls(**d)
+
+  def norm_schedule(self, phases: int) -> str:
+    """The schedule a learner with a `phases`-phase env group runs: `obs_norm_schedule` with 'auto' resolved;
+    before_act with a pipeline is refused."""
+    if self.obs_norm_schedule == "auto":
+      return "before_act" if phases == 1 else "after_act"
+    if self.obs_norm_schedule == "before_act" and phases > 1:
+      raise ValueError(f"--learner.model.obs-norm-schedule before_act with --pipeline {phases}: a pipelined env "
+                       f"group's first phase acts before its last phase's observations arrive (accepted: auto, "
+                       f"after_act, rollout)")
+    return self.obs_norm_schedule
 
 
 def mlp(sizes: list[int], activation=nn.ELU, last_activation: bool = True) -> nn.Sequential:

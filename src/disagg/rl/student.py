@@ -175,7 +175,7 @@ class Student(nn.Module):
 
 
 def student_cfg_from_dict(d: dict) -> StudentCfg:
-  return StudentCfg(**{**d, "model": ModelCfg(**d["model"])})
+  return StudentCfg(**{**d, "model": ModelCfg.from_dict(d["model"])})
 
 
 def load_student(path: Path, device) -> Student:

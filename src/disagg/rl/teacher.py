@@ -47,7 +47,7 @@ def read_checkpoint(path: Path) -> dict:
 def load_teacher(path: Path, device) -> Teacher:
   state = read_checkpoint(path)
   spec = EnvSpec.from_dict(state["spec"])
-  policy = Policy(spec, ModelCfg(**state["config"]["model"]), tuple(state["groups"]["actor"]),
+  policy = Policy(spec, ModelCfg.from_dict(state["config"]["model"]), tuple(state["groups"]["actor"]),
                   tuple(state["groups"]["critic"]))
   policy.load_state_dict(state["policy"])
   policy = policy.to(device).eval().requires_grad_(False)

@@ -62,6 +62,7 @@ def check_train_cfg(cfg: TrainCfg):
   if cfg.num_envs % pipeline:
     raise ValueError(f"--num-envs {cfg.num_envs} with --pipeline {pipeline}: each sim steps its envs in "
                      f"{pipeline} equal parts, so --num-envs must be divisible by {pipeline}")
+  cfg.learner.model.norm_schedule(pipeline)
   return task_cfg
 
 
@@ -107,7 +108,7 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
 def load_policy(path: Path, envs, device) -> Policy:
   """A checkpoint's policy (with its normalizers) for deterministic play."""
   state = torch.load(path, map_location=device, weights_only=False)
-  policy = Policy(envs.spec, ModelCfg(**state["config"]["model"]), tuple(state["groups"]["actor"]),
+  policy = Policy(envs.spec, ModelCfg.from_dict(state["config"]["model"]), tuple(state["groups"]["actor"]),
                   tuple(state["groups"]["critic"])).to(device)
   policy.load_state_dict(state["policy"])
   return policy.eval()
