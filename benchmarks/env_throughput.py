@@ -1,8 +1,10 @@
 """Env-steps/s against num_envs for every grasp task variant, and the simulator's memory per world.
 
-Each (variant, num_envs) point runs in a fresh process, so its memory is its own: on CPU the growth of
-the process's resident memory from just before the env is built to after the timed steps; on a GPU the
-growth of device memory in use (cudaMemGetInfo, which sees Warp's allocations as well as torch's).
+Each (variant, num_envs) point runs in a fresh process, so its memory is its own: on CPU the process's
+peak resident memory (VmHWM, reset just before the env is built) above its resident memory then, which
+sees what building, resetting, stepping and rendering held at once; on a GPU the growth of device memory
+in use from before the env to after the timed steps (cudaMemGetInfo, which sees Warp's allocations as well
+as torch's, but no transient peak between the two readings).
 A line fitted through the world counts splits memory into a fixed part and a per-world part.
 
   python benchmarks/env_throughput.py --device cpu --num-envs 4 16 64 --steps 20
@@ -28,16 +30,17 @@ VARIANTS = {
 }
 
 
-def _memory_bytes(device: str) -> int:
+def _memory_bytes(device: str, peak: bool = False) -> int:
+  """Device memory in use (cuda), or this process's resident memory: its peak since `reset_peak` if `peak`."""
   if device.startswith("cuda"):
     import torch
 
     torch.cuda.synchronize()
     free, total = torch.cuda.mem_get_info()
     return total - free
-  import psutil
+  from disagg.capacity.measure import resident
 
-  return psutil.Process().memory_info().rss
+  return resident("VmHWM" if peak else "VmRSS")
 
 
 def _timed(fn, steps: int, device: str) -> float:
@@ -65,6 +68,10 @@ def worker(variant: str, num_envs: int, steps: int, warmup: int, device: str) ->
   if device.startswith("cuda"):
     torch.cuda.init()
   before = _memory_bytes(device)
+  if not device.startswith("cuda"):
+    from disagg.capacity.measure import reset_peak
+
+    reset_peak()
   cfg = task_cfg(task)
   cfg.camera.resolution = resolution
   env = make_env(task, num_envs, device=device, cfg=cfg, seed=0)
@@ -75,7 +82,7 @@ def worker(variant: str, num_envs: int, steps: int, warmup: int, device: str) ->
     env.sim.sense()
   elapsed = _timed(lambda: env.step(action), steps, device)
   result = {"variant": variant, "num_envs": num_envs, "env_steps_per_s": steps * num_envs / elapsed,
-            "memory_bytes": _memory_bytes(device) - before}
+            "memory_bytes": _memory_bytes(device, peak=True) - before}
   if cfg.kind != "state":
     result["render_steps_per_s"] = steps * num_envs / _timed(env.sim.sense, steps, device)
   return result
