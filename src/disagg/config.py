@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import copy
+import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
+import torch
 import tyro
 
 from disagg.rl.distill import DistillerCfg
@@ -18,6 +20,16 @@ from disagg.tasks.grasp.env_cfg import EXTRA_OBS
 from disagg.tasks.grasp.cameras import parse_resolution
 
 Device = Literal["cpu", "cuda"]
+
+
+def resolve_device(device: str) -> str:
+  """'cuda' -> 'cuda:0' when a GPU is visible, else 'cpu' with a warning."""
+  if device == "cuda":
+    if torch.cuda.is_available():
+      return "cuda:0"
+    print("[disagg] no GPU visible: running on cpu", file=sys.stderr)
+    return "cpu"
+  return device
 
 
 @dataclass

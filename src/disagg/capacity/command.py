@@ -7,7 +7,7 @@ from pathlib import Path
 
 from disagg.capacity.measure import measure_figures, model_key
 from disagg.capacity.plan import Figures, Node, Row, plan, render
-from disagg.config import PlanCfg, TaskSelect
+from disagg.config import PlanCfg, TaskSelect, resolve_device
 from disagg.rl.models import ModelCfg
 from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES
 
@@ -45,7 +45,6 @@ def load_figures(path: Path, cfg: PlanCfg) -> Figures:
 
 
 def measure_here(cfg: PlanCfg) -> Figures:
-  from disagg.eval.play import resolve_device
 
   task = cfg.task or DEFAULT_TASK
   task_cfg = TaskSelect(task=task, resolution=cfg.resolution).resolved_task_cfg()  # checks both

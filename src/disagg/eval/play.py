@@ -4,7 +4,6 @@ runs too."""
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -12,19 +11,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from disagg.config import PlayCfg, ViewCfg
+from disagg.config import PlayCfg, ViewCfg, resolve_device
 from disagg.eval import frames as fr
 from disagg.tasks.grasp.cameras import VIEWER_CAMERA
-
-
-def resolve_device(device: str) -> str:
-  """'cuda' -> 'cuda:0' when a GPU is visible, else 'cpu' with a warning."""
-  if device == "cuda":
-    if torch.cuda.is_available():
-      return "cuda:0"
-    print("[disagg] no GPU visible: running on cpu", file=sys.stderr)
-    return "cpu"
-  return device
 
 
 def _pictures(env, obs, kind: str, near: float, far: float, worlds: int) -> list[np.ndarray]:

@@ -6,9 +6,8 @@ import time
 from collections import deque
 from pathlib import Path
 
-from disagg.config import DistillCfg
+from disagg.config import DistillCfg, resolve_device
 from disagg.envs.factory import check_teacher_task, make_env_group
-from disagg.eval.play import resolve_device
 from disagg.rl.distill import Distiller
 from disagg.rl.run_loop import Loop, close_envs, run_iterations
 from disagg.rl.teacher import load_teacher, read_checkpoint

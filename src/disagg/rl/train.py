@@ -9,9 +9,8 @@ from pathlib import Path
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from disagg.config import TrainCfg
+from disagg.config import TrainCfg, resolve_device
 from disagg.envs.factory import make_env_group
-from disagg.eval.play import resolve_device
 from disagg.rl.learner import Learner
 from disagg.rl.models import ModelCfg, Policy
 from disagg.rl.rollout_stats import object_table_markdown
