@@ -201,6 +201,13 @@ def test_grasp_distillation_runs_locally_with_both_success_rates(tmp_path, depth
   assert student.encoders["stereo_rgb"].shape == (3, 60, 80)  # one view: the pair shares the encoder
   summary = json.loads((log_dir / "summary.json").read_text())
   assert summary["iterations"] == 2 and 0.0 <= summary["success_student"] <= 1.0
+  # The student, as deployed, drives `disagg eval` (and play) on the stereo task alone: no depth rendered.
+  out = tmp_path / "eval"
+  assert main(["eval", "--task", STEREO, "--checkpoint", str(log_dir / "last.pt"), "--resolution", "80x60",
+               "--num-envs", "2", "--episodes", "2", "--device", "cpu", "--env.episode-length-s", "0.2",
+               "--out", str(out)]) == 0
+  results = json.loads((out / "results.json").read_text())
+  assert results["source"].startswith("student") and results["episodes"] == 2
 
 
 def test_the_state_teacher_baseline_is_one_flag_apart(tmp_path):

@@ -18,7 +18,6 @@ import torch
 from tqdm import tqdm
 
 from disagg.config import EvalCfg
-from disagg.envs.spec import EnvSpec
 from disagg.eval.play import Recorder, Actor, build_view_env, check_view_cfg
 from disagg.rl.rollout_stats import object_table_markdown
 
@@ -56,15 +55,6 @@ def adr_progress(value: str, checkpoint_state: dict | None) -> float:
   return alpha
 
 
-def _check_checkpoint_spec(path: Path, state: dict, spec: EnvSpec) -> None:
-  """The policy must see the observation groups and act in the action space it was trained with."""
-  trained = EnvSpec.from_dict(state["spec"])
-  if trained.obs != spec.obs or trained.action_dim != spec.action_dim:
-    raise ValueError(f"--checkpoint {path}: trained on observations {[(o.name, o.shape) for o in trained.obs]} "
-                     f"with {trained.action_dim} actions; this task has {[(o.name, o.shape) for o in spec.obs]} "
-                     f"with {spec.action_dim} (another task, resolution or action space)")
-
-
 def _check(cfg: EvalCfg) -> tuple[object, dict | None, float]:
   """Refuse bad input before anything is built or written; returns the task config, the checkpoint (if
   any) and the ADR progress."""
@@ -86,9 +76,7 @@ def run_eval(cfg: EvalCfg) -> dict:
   env.set_adr_progress(alpha)  # before the first reset, so the first episodes draw from these ranges too
   envs = LocalEnvs(env)
   policy = cfg.checkpoint if cfg.actions == "policy" else None
-  if policy is not None:
-    _check_checkpoint_spec(cfg.checkpoint, state, envs.spec)
-  actor = Actor(cfg, envs, env, task, policy)
+  actor = Actor(cfg, envs, env, task, policy)  # a checkpoint of another layout is refused here
   recorder = Recorder(cfg, env, task)
 
   n, per_env = cfg.num_envs, math.ceil(cfg.episodes / cfg.num_envs)
@@ -124,7 +112,7 @@ def run_eval(cfg: EvalCfg) -> dict:
   lo, hi = wilson_interval(successes, episodes)
   rows = objects.tolist()
   results = {
-    "task": cfg.task, "source": f"policy {cfg.checkpoint}" if policy else f"{cfg.actions} actions",
+    "task": cfg.task, "source": f"{actor.kind} {cfg.checkpoint}" if policy else f"{cfg.actions} actions",
     "adr_progress": alpha, "randomization": task.randomization.enabled, "num_envs": n, "episodes": episodes,
     "episode_success_rate": successes / episodes, "episode_success_wilson_95": [lo, hi],
     "instant_success_rate": float(instant) / steps, "time_to_success_s": float(timed.sum()) / successes if successes else None,

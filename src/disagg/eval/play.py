@@ -29,31 +29,32 @@ def _pictures(env, obs, kind: str, near: float, far: float, worlds: int) -> list
 
 
 class Actor:
-  """Where play's actions come from: zeros, uniform noise, the scripted grasp, or a checkpoint's policy
-  (its mean)."""
+  """Where play's actions come from: zeros, uniform noise, the scripted grasp, or a checkpoint's actor (the
+  mean of a `disagg train` policy or a `disagg distill` student, as deployed: its actor groups alone)."""
 
   def __init__(self, cfg: ViewCfg, envs, env, task, checkpoint: Path | None) -> None:
     """`cfg.actions` says where the actions come from unless a `checkpoint` is given."""
     self.cfg, self.envs = cfg, envs
     self.generator = torch.Generator(device=envs.device).manual_seed(cfg.seed)
-    self.policy = self.oracle = None
+    self.model = self.oracle = None
     if checkpoint is None and cfg.actions == "oracle":
       from disagg.tasks.grasp.oracle import GraspOracle
 
       self.oracle = GraspOracle(env, task.table.goal)
     if checkpoint is not None:
-      from disagg.rl.train import load_policy
+      from disagg.rl.export import zero_state
 
-      self.policy = load_policy(checkpoint, envs, envs.device)
-      self.state = self.policy.initial_state(cfg.num_envs, envs.device)
+      item = load_actor(checkpoint, envs.spec)
+      self.model, self.clip, self.kind = item.model.to(envs.device).eval(), item.action_clip, item.kind
+      self.state = zero_state(self.model, cfg.num_envs, envs.device)
       self.starts = torch.ones(cfg.num_envs, dtype=torch.bool, device=envs.device)
 
   @torch.no_grad()
   def __call__(self, obs) -> torch.Tensor:
     n, dim = self.cfg.num_envs, self.envs.spec.action_dim
-    if self.policy is not None:
-      mean, _, self.state = self.policy.act(obs, self.state, self.starts)
-      return mean.clamp(-1.0, 1.0)
+    if self.model is not None:
+      mean, self.state, _ = self.model.deploy_step(obs, self.state, self.starts)
+      return mean.clamp(-self.clip, self.clip) if self.clip > 0 else mean  # as training sent them
     if self.oracle is not None:
       return self.oracle()
     if self.cfg.actions == "zero":
@@ -61,8 +62,24 @@ class Actor:
     return torch.rand(n, dim, device=self.envs.device, generator=self.generator) * 2 - 1
 
   def observe(self, batch) -> None:
-    if self.policy is not None:
+    if self.model is not None:
       self.starts = batch.done
+
+
+def load_actor(path: Path, spec):
+  """A checkpoint's actor (policy or student, on the CPU) after checking that the env `spec` gives it every
+  observation group it reads, in its shape and dtype, and takes its actions; else a ValueError naming the
+  checkpoint and both layouts."""
+  from disagg.rl.export import load_exportable
+
+  item = load_exportable(path)
+  groups = item.model.actor_groups
+  wanted = [(g, tuple(item.spec.group(g).shape), item.spec.group(g).dtype) for g in groups]
+  have = [(o.name, tuple(o.shape), o.dtype) for o in spec.obs]
+  if not set(wanted) <= set(have) or item.spec.action_dim != spec.action_dim:
+    raise ValueError(f"--checkpoint {path}: trained on observations {wanted} with {item.spec.action_dim} actions; "
+                     f"this task has {have} with {spec.action_dim} (another task, resolution or action space)")
+  return item
 
 
 class Recorder:

@@ -110,10 +110,10 @@ def load_exportable(path: Path) -> Exportable:
   return LOADERS[kind](path, state)
 
 
-def zero_state(model: nn.Module, n: int) -> State:
-  """The actor's zero state of n envs on the CPU: `deploy_state` (a Policy's actor), or `initial_state` of
-  a model that is an actor alone (the student's)."""
-  return model.deploy_state(n, "cpu") if hasattr(model, "deploy_state") else model.initial_state(n, "cpu")
+def zero_state(model: nn.Module, n: int, device="cpu") -> State:
+  """The actor's zero state of n envs: `deploy_state` (a Policy's actor), or `initial_state` of a model that
+  is an actor alone (the student's)."""
+  return model.deploy_state(n, device) if hasattr(model, "deploy_state") else model.initial_state(n, device)
 
 
 class ActorGraph(nn.Module):

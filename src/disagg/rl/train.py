@@ -12,7 +12,6 @@ from torch.utils.tensorboard import SummaryWriter
 from disagg.config import TrainCfg, resolve_device
 from disagg.envs.factory import make_env_group
 from disagg.rl.learner import Learner
-from disagg.rl.models import ModelCfg, Policy
 from disagg.rl.rollout_stats import object_table_markdown
 from disagg.rl.run_loop import Loop, run_iterations
 
@@ -102,12 +101,3 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
   run_iterations(learner, envs, loop, iterations=cfg.iterations, desc=f"train {cfg.task}", log_dir=Path(cfg.log_dir),
                  save_interval=cfg.learner.save_interval, is_main=is_main, rank=rank, started=started)
   return learner
-
-
-def load_policy(path: Path, envs, device) -> Policy:
-  """A checkpoint's policy (with its normalizers) for deterministic play."""
-  state = torch.load(path, map_location=device, weights_only=False)
-  policy = Policy(envs.spec, ModelCfg.from_dict(state["config"]["model"]), tuple(state["groups"]["actor"]),
-                  tuple(state["groups"]["critic"])).to(device)
-  policy.load_state_dict(state["policy"])
-  return policy.eval()
