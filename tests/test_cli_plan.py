@@ -38,6 +38,18 @@ def test_from_replays_the_figures_and_save_writes_them_back(saved, tmp_path, cap
   assert "| 3+1 | 3 | 1 |" in out and "mini-batches of 2560 samples" in out
 
 
+def test_figures_saved_with_an_older_normalizer_schedule_field_still_replay(saved, tmp_path, capsys):
+  """When the normalizers learn costs nothing: figures whose key holds obs_norm_every_step replay, and so
+  does a run with another --learner.model.obs-norm-schedule."""
+  fig, _ = saved
+  key = json.loads(fig.model)
+  key["model"]["obs_norm_every_step"] = True
+  old = tmp_path / "old.json"
+  old.write_text(json.dumps(fig.to_json() | {"model": json.dumps(key, sort_keys=True)}))
+  assert main(["plan", "--from", str(old), "--learner.model.obs-norm-schedule", "rollout"]) == 0
+  assert "| topology" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("flags, match", [
   (["--task", "Disagg-Grasp-KukaAllegro-State"], "figures of --task Disagg-Grasp-KukaAllegro-Depth, not"),
   (["--resolution", "320x240"], "figures of --resolution 160x120, not 320x240"),

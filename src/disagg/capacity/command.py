@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from disagg.capacity.measure import measure_figures, model_key
+from disagg.capacity.measure import SCHEDULE_FIELDS, measure_figures, model_key
 from disagg.capacity.plan import Figures, Node, Row, plan, render
 from disagg.config import PlanCfg, TaskSelect, resolve_device
 from disagg.rl.models import ModelCfg
@@ -34,7 +34,8 @@ def load_figures(path: Path, cfg: PlanCfg) -> Figures:
   have = json.loads(fig.model)
   # A model field added after the figures were saved counts as its default there.
   defaults = json.loads(model_key(ModelCfg(), cfg.learner.ppo))["model"]
-  have["model"] = {k: have.get("model", {}).get(k, v) for k, v in defaults.items()} | have.get("model", {})
+  saved = {k: v for k, v in have.get("model", {}).items() if k not in SCHEDULE_FIELDS}
+  have["model"] = {k: saved.get(k, v) for k, v in defaults.items()} | saved
   if want != have:
     models = want.get("model", {}), have.get("model", {})
     differ = sorted({k for k in {*models[0], *models[1]} if models[0].get(k) != models[1].get(k)}
