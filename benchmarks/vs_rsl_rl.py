@@ -78,7 +78,8 @@ def run_rsl_rl(args, seed: int) -> tuple[float, float]:
 def mjlab_learner_cfg(horizon: int, normalize_obs: bool, clip_grad_per_network: bool = True,
                       obs_norm_schedule: str = "auto", obs_norm_warm_start: bool = False):
   """Our LearnerCfg with the PPO settings and networks of mjlab's cartpole rsl_rl config, where both have them:
-  actions unclipped, raw unnormalized values (clipped by clip_param), the std itself learned."""
+  actions unclipped, raw unnormalized values (clipped by clip_param), the std itself learned, one mini-batch
+  split per update."""
   from mjlab.tasks.registry import load_rl_cfg
 
   from disagg.rl import LearnerCfg, ModelCfg, PPOCfg
@@ -90,7 +91,8 @@ def mjlab_learner_cfg(horizon: int, normalize_obs: bool, clip_grad_per_network: 
                entropy_coef=alg.entropy_coef, value_coef=2.0 * alg.value_loss_coef, bounds_coef=0.0,
                learning_rate=alg.learning_rate, kl_target=alg.desired_kl, max_grad_norm=alg.max_grad_norm,
                lr_min=RSL_RL_LR_BOUNDS[0], lr_max=RSL_RL_LR_BOUNDS[1], clip_actions=ref.clip_actions or 0.0,
-               clip_grad_per_network=clip_grad_per_network, normalize_value=False)
+               clip_grad_per_network=clip_grad_per_network, normalize_value=False,
+               reshuffle_each_epoch=False)  # rsl_rl draws one split per update for all its epochs
   dist = ref.actor.distribution_cfg or {}
   model = ModelCfg(actor_rnn_hidden=0, actor_mlp=tuple(ref.actor.hidden_dims), critic_rnn_hidden=0,
                    critic_mlp=tuple(ref.critic.hidden_dims), init_log_std=math.log(dist.get("init_std", 1.0)),

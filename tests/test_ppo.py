@@ -193,6 +193,20 @@ def test_before_act_is_refused_with_a_pipeline_and_auto_picks_per_phases():
   assert old.obs_norm_schedule == "rollout" and old.actor_mlp == (8, 8)
 
 
+@pytest.mark.parametrize("reshuffle", [True, False])
+def test_minibatch_splits_are_drawn_each_epoch_or_once_per_update(monkeypatch, reshuffle):
+  learner = _scripted_learner(epochs=3, reshuffle_each_epoch=reshuffle)
+  learner.rollout()
+  drawn, seen = [], []
+  draw, samples = learner.storage.minibatch_samples, learner.storage.samples
+  monkeypatch.setattr(learner.storage, "minibatch_samples", lambda *a: drawn.append(draw(*a)) or drawn[-1])
+  monkeypatch.setattr(learner.storage, "samples", lambda ids: seen.append(ids) or samples(ids))
+  learner.ppo.update(learner.storage, torch.Generator().manual_seed(0))
+  assert len(drawn) == (3 if reshuffle else 1) and len(seen) == 3  # one mini-batch per epoch
+  assert all(sorted(ids.tolist()) == list(range(12)) for ids in seen)  # each epoch sees every sample once
+  assert (seen[0].tolist() != seen[1].tolist()) == reshuffle
+
+
 def test_kl_of_diagonal_gaussians():
   gen = torch.Generator().manual_seed(0)
   old_mean, new_mean = torch.randn(5, 3, generator=gen), torch.randn(5, 3, generator=gen)

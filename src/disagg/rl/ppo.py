@@ -39,6 +39,8 @@ class PPOCfg:
   """Mini-batches per epoch, split by env (a fraction of the envs each); None: 4 unless minibatch_samples is set."""
   minibatch_samples: int | None = None
   """Or a fixed count of samples per mini-batch: horizon x a divisor of the envs (DextrAH: 16384 = 1024 x 16)."""
+  reshuffle_each_epoch: bool = True
+  """Draw a new mini-batch split every epoch; False keeps the first epoch's split for all of them (rsl_rl)."""
   clip: float = 0.2
   """Ratio and value clip (epsilon)."""
   gamma: float = 0.998
@@ -168,12 +170,11 @@ class PPO:
     count = 0
     recurrent = self.policy.recurrent
     num_minibatches = cfg.minibatches(storage.num_envs)
+    split = None
     for _ in range(cfg.epochs):
-      if recurrent:
-        batches = (storage.sequences(ids) for ids in storage.minibatch_envs(num_minibatches, generator))
-      else:
-        batches = (storage.samples(ids) for ids in storage.minibatch_samples(num_minibatches, generator))
-      for batch in batches:
+      if split is None or cfg.reshuffle_each_epoch:
+        split = (storage.minibatch_envs if recurrent else storage.minibatch_samples)(num_minibatches, generator)
+      for batch in (storage.sequences(ids) if recurrent else storage.samples(ids) for ids in split):
         mean, value = self.evaluate(batch)
         dist = self.distribution(mean)
         log_prob = dist.log_prob(batch["actions"]).sum(-1)
