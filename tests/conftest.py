@@ -55,3 +55,34 @@ def run_ranks(tmp_path):
     return outs, [p.returncode for p in procs]
 
   return run
+
+
+@pytest.fixture
+def ctrl_c_then_resume():
+  """Run a `disagg train|distill ... --iterations N --log-dir D` command (N large, checkpoints every
+  iteration), Ctrl-C it once model_1.pt exists, check it exits 130 having saved, then resume it for one more
+  iteration; returns the interrupted checkpoint."""
+  import signal
+  import subprocess
+  import time
+
+  import torch
+
+  def run(cmd: list[str], log_dir: Path) -> dict:
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while not (log_dir / "model_1.pt").exists() and time.time() < deadline:  # an iteration has run
+      time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted: saved" in err, err[-2000:]
+    state = torch.load(log_dir / "last.pt", weights_only=False)
+    assert state["iteration"] >= 1
+    until = cmd.index("--iterations") + 1
+    resumed = subprocess.run([*cmd[:until], str(state["iteration"] + 1), *cmd[until + 1:], "--resume",
+                              str(log_dir / "last.pt")], capture_output=True, text=True, timeout=120)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert torch.load(log_dir / "last.pt", weights_only=False)["iteration"] == state["iteration"] + 1
+    return state
+
+  return run

@@ -73,29 +73,12 @@ def test_missing_checkpoint_is_refused(tmp_path, capsys):
   assert "no such checkpoint" in capsys.readouterr().err
 
 
-def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path):
-  import os
-  import signal
-  import subprocess
+def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path, ctrl_c_then_resume):
   import sys
-  import time
 
   log_dir = tmp_path / "interrupted"
   cmd = [sys.executable, "-m", "disagg.cli", "train", "--task", "Disagg-Toy-Memory", "--num-envs", "32",
          "--iterations", "100000", "--device", "cpu", "--log-dir", str(log_dir),
          "--learner.model.actor-rnn-hidden", "32", "--learner.model.critic-rnn-hidden", "32",
          "--learner.save-interval", "1"]
-  proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-  deadline = time.time() + 240
-  while not (log_dir / "model_1.pt").exists() and time.time() < deadline:  # an iteration has run
-    time.sleep(0.5)
-  proc.send_signal(signal.SIGINT)
-  _, err = proc.communicate(timeout=60)
-  assert proc.returncode == 130, err[-2000:]
-  assert "interrupted: saved" in err
-  state = torch.load(log_dir / "last.pt", weights_only=False)
-  assert state["iteration"] >= 1
-  resumed = subprocess.run([*cmd[:9], str(state["iteration"] + 1), *cmd[10:], "--resume", str(log_dir / "last.pt")],
-                           capture_output=True, text=True, timeout=120, env=os.environ)
-  assert resumed.returncode == 0, resumed.stderr[-2000:]
-  assert torch.load(log_dir / "last.pt", weights_only=False)["iteration"] == state["iteration"] + 1
+  assert "kind" not in ctrl_c_then_resume(cmd, log_dir)  # a training checkpoint

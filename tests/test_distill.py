@@ -2,10 +2,8 @@
 position, resume is exact, Ctrl-C saves, the grasp task distills locally and on 2 sims, bad input is refused."""
 
 import json
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -116,25 +114,12 @@ def test_resume_is_bitwise_identical_to_an_uninterrupted_run(tmp_path):
     assert torch.equal(a, b), name
 
 
-def test_ctrl_c_saves_a_student_checkpoint_that_resumes(tmp_path):
+def test_ctrl_c_saves_a_student_checkpoint_that_resumes(tmp_path, ctrl_c_then_resume):
   teacher, log_dir = scripted_teacher(tmp_path / "teacher.pt"), tmp_path / "interrupted"
   cmd = [sys.executable, "-m", "disagg.cli", "distill", "--task", TOY, "--teacher", str(teacher), "--device", "cpu",
          "--num-envs", "8", "--iterations", "100000", "--log-dir", str(log_dir), "--distill.save-interval", "1",
          "--distill.num-minibatches", "1"]
-  proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-  deadline = time.time() + 240
-  while not (log_dir / "model_1.pt").exists() and time.time() < deadline:  # an iteration has run
-    time.sleep(0.5)
-  proc.send_signal(signal.SIGINT)
-  _, err = proc.communicate(timeout=60)
-  assert proc.returncode == 130 and "interrupted: saved" in err, err[-2000:]
-  state = torch.load(log_dir / "last.pt", weights_only=False)
-  assert state["kind"] == "student" and state["iteration"] >= 1
-  until = cmd.index("--iterations") + 1
-  resumed = subprocess.run([*cmd[:until], str(state["iteration"] + 1), *cmd[until + 1:], "--resume",
-                            str(log_dir / "last.pt")], capture_output=True, text=True, timeout=120)
-  assert resumed.returncode == 0, resumed.stderr[-2000:]
-  assert torch.load(log_dir / "last.pt", weights_only=False)["iteration"] == state["iteration"] + 1
+  assert ctrl_c_then_resume(cmd, log_dir)["kind"] == "student"
 
 
 def test_deploy_step_of_teacher_and_student(tmp_path):
