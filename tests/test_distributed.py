@@ -68,14 +68,22 @@ def test_pipelined_simulators_learn_the_same_as_one_process(tmp_path, one_proces
   assert torch.load(tmp_path / "p" / "last.pt", weights_only=False)["iteration"] == 3
 
 
-def test_pipeline_needs_simulators_and_divisible_envs():
-  colocated = disagg("train", *TOY, "--pipeline", "2", "--num-envs", "4", "--iterations", "1")
-  assert colocated.returncode == 2 and "--pipeline 2: needs simulator ranks" in colocated.stderr
-  odd = disagg("train", *TOY, "--sims", "2", "--pipeline", "2", "--num-envs", "5", "--iterations", "1")
-  assert odd.returncode == 2 and "--num-envs 5 with --pipeline 2" in odd.stderr
-  before = disagg("train", *TOY, "--sims", "2", "--pipeline", "2", "--num-envs", "4", "--iterations", "1",
-                  "--learner.model.obs-norm-schedule", "before_act")
-  assert before.returncode == 2 and "obs-norm-schedule before_act with --pipeline 2" in before.stderr
+@pytest.mark.parametrize("flags, message", [
+  (["--pipeline", "2", "--num-envs", "4"], "--pipeline 2: needs simulator ranks"),
+  (["--sims", "2", "--pipeline", "2", "--num-envs", "5"], "--num-envs 5 with --pipeline 2"),
+  (["--sims", "2", "--pipeline", "2", "--num-envs", "4", "--learner.model.obs-norm-schedule", "before_act"],
+   "obs-norm-schedule before_act with --pipeline 2"),
+])
+def test_pipeline_needs_simulators_divisible_envs_and_a_normalizer_it_can_run(flags, message, tmp_path, capsys):
+  """Refused by the command line before any rank starts (in this process: nothing is launched); a flag that
+  contradicts another within one config is refused while tyro parses (SystemExit 2), the others after."""
+  from disagg.cli import main
+
+  try:
+    code = main(["train", *TOY, *flags, "--iterations", "1", "--log-dir", str(tmp_path / "run")])
+  except SystemExit as exit_:
+    code = exit_.code
+  assert code == 2 and message in capsys.readouterr().err and not (tmp_path / "run").exists()
 
 
 def test_data_parallel_matches_one_process_within_allreduce_tolerance(tmp_path, one_process):
