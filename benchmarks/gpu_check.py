@@ -70,7 +70,7 @@ FULL = Sizes()
 QUICK = Sizes(resolution="80x60", sim_envs=(4,), sim_steps=3, memory_envs=4, train_envs=4, train_seconds=0.0,
               train_save_interval=2, disagg_envs=4, disagg_iterations=2, timeout_s=300.0,
               model_flags=("--learner.model.actor-rnn-hidden", "32", "--learner.model.critic-rnn-hidden", "32",
-                           "--learner.model.actor-mlp", "(32,)", "--learner.model.critic-mlp", "(32,)"))
+                           "--learner.model.actor-mlp", "32", "--learner.model.critic-mlp", "32"))
 
 
 def hardware(device: str) -> str:
@@ -161,9 +161,8 @@ def train_command(device: str, sizes: Sizes, log_dir: Path) -> list[str]:
 
 
 def disagg_flags(device: str) -> list[str]:
-  """One sim and one learner, both on `device` (over gloo, which lets two ranks share a GPU); tuple flags take
-  Python syntax (mjlab's tyro flags)."""
-  return ["--sims", "1", "--backend", "gloo", "--sim-devices", repr((device,)), "--learner-devices", repr((device,))]
+  """One sim and one learner, both on `device` (over gloo, which lets two ranks share a GPU)."""
+  return ["--sims", "1", "--backend", "gloo", "--sim-devices", device, "--learner-devices", device]
 
 
 def disagg_command(device: str, sizes: Sizes, log_dir: Path) -> list[str]:

@@ -35,7 +35,8 @@ def train(args: argparse.Namespace, log_dir: Path) -> int:
          "--num-envs", str(args.num_envs), "--sims", str(args.sims), "--iterations", str(args.iterations),
          "--seed", str(args.seed), "--log-dir", str(log_dir), "--env.objects.num-objects", str(args.objects),
          "--learner.model.actor-rnn-hidden", "0", "--learner.model.critic-rnn-hidden", "0",
-         "--learner.model.actor-mlp", args.actor_mlp, "--learner.model.critic-mlp", args.critic_mlp]
+         "--learner.model.actor-mlp", *map(str, args.actor_mlp), "--learner.model.critic-mlp",
+         *map(str, args.critic_mlp)]
   if args.resume:
     last = log_dir / "last.pt"
     if not last.is_file():
@@ -94,8 +95,8 @@ def main() -> None:
   parser.add_argument("--num-envs", type=int, default=128, help="parallel envs per sim (as many as the machine allows)")
   parser.add_argument("--sims", type=int, default=2, help="simulator ranks beside the learner (0: colocated)")
   parser.add_argument("--objects", type=int, default=10, help="object subset: the first K procedural objects")
-  parser.add_argument("--actor-mlp", default="256,256,128", help="actor MLP (no LSTM: sized for a CPU)")
-  parser.add_argument("--critic-mlp", default="512,256", help="critic MLP (no LSTM)")
+  parser.add_argument("--actor-mlp", type=int, nargs="+", default=[256, 256, 128], help="actor MLP (no LSTM: sized for a CPU)")
+  parser.add_argument("--critic-mlp", type=int, nargs="+", default=[512, 256], help="critic MLP (no LSTM)")
   parser.add_argument("--resume", action="store_true", help="go on from the log folder's last.pt")
   parser.add_argument("--video-steps", type=int, default=240,
                       help="steps of `disagg play` of the final policy (frames.png, video.mp4 in OUT/play; 0: none)")

@@ -29,13 +29,13 @@ TEACHER_TASKS = {"depth": "Disagg-Grasp-KukaAllegro-Depth", "state": "Disagg-Gra
 STUDENT_TASK = "Disagg-Grasp-KukaAllegro-StereoRGB"
 TOY = "Disagg-Toy-PixelReachDistill"
 SMOKE = {"seeds": [0], "teacher_iterations": 2, "iterations": 2, "num_envs": 8, "device": "cpu",
-         "tags": "distill/return_student,distill/object_pos_error_cm"}
+         "tags": ["distill/return_student", "distill/object_pos_error_cm"]}
 """--smoke: the toy (no success rate: the students' return is plotted), one seed, 2 iterations of each run."""
-SMOKE_TEACHERS = {"depth": ["--learner.actor-groups", "('proprio', 'depth')"],
-                  "state": ["--learner.actor-groups", "('proprio', 'object')"]}
+SMOKE_TEACHERS = {"depth": ["--learner.actor-groups", "proprio", "depth"],
+                  "state": ["--learner.actor-groups", "proprio", "object"]}
 """--smoke's teachers on the toy: one reads the depth image, the other the target vector (the state)."""
 SMOKE_FLAGS = ["--learner.ppo.horizon", "8", "--learner.ppo.seq-len", "8", "--learner.ppo.num-minibatches", "1",
-               "--learner.critic-groups", "('proprio', 'privileged')"]
+               "--learner.critic-groups", "proprio", "privileged"]
 
 
 def run_dir(out: Path, role: str, kind: str, seed: int) -> Path:
@@ -104,8 +104,8 @@ def plot(args) -> Path:
   from disagg.eval.plot import run_plot
 
   runs = tuple(run_dir(args.out, "students", kind, seed) for kind in KINDS for seed in args.seeds)
-  groups = ",".join(f"{kind}={args.out / 'students' / kind}/*" for kind in KINDS)
-  return run_plot(PlotCfg(run_dirs=runs, out=args.out / "students.png", group=groups, tags=args.tags,
+  groups = tuple(f"{kind}={args.out / 'students' / kind}/*" for kind in KINDS)
+  return run_plot(PlotCfg(run_dirs=runs, out=args.out / "students.png", group=groups, tags=tuple(args.tags),
                           title="students of depth vs state teachers (mean, min..max over seeds)"))
 
 
@@ -119,7 +119,7 @@ def parse(argv: list[str] | None = None):
   parser.add_argument("--device", default="cuda")
   parser.add_argument("--depth-teachers", nargs="+", default=[], help="depth teacher checkpoints, one per seed")
   parser.add_argument("--state-teachers", nargs="+", default=[], help="state teacher checkpoints, one per seed")
-  parser.add_argument("--tags", default="success/student,success/teacher,distill/object_pos_error_cm")
+  parser.add_argument("--tags", nargs="+", default=["success/student", "success/teacher", "distill/object_pos_error_cm"])
   parser.add_argument("--out", type=Path, default=Path("runs/distill_teachers"))
   parser.add_argument("--smoke", action="store_true", help="the CPU-sized toy version (a smoke run)")
   parser.add_argument("--report-only", action="store_true", help="aggregate finished runs, run nothing")

@@ -33,8 +33,8 @@ QUICK = {"resolutions": ["80x60"], "gpus": 2, "dp_envs": [4], "disagg_envs": [4]
 """--quick: one seed, one tiny resolution, two ranks per mode, 4 envs in all, one iteration, on the CPU."""
 QUICK_TRAIN = ["--learner.ppo.horizon", "4", "--learner.ppo.seq-len", "4", "--learner.ppo.epochs", "1",
                "--learner.ppo.num-minibatches", "1", "--learner.model.actor-rnn-hidden", "16",
-               "--learner.model.critic-rnn-hidden", "16", "--learner.model.actor-mlp", "16,",
-               "--learner.model.critic-mlp", "16,"]
+               "--learner.model.critic-rnn-hidden", "16", "--learner.model.actor-mlp", "16",
+               "--learner.model.critic-mlp", "16"]
 """--quick's network and PPO sizes (the paper's would take minutes per iteration on a CPU)."""
 
 

@@ -71,7 +71,7 @@ def test_the_overheads_flags_reach_the_plan(saved, capsys):
   (["--resolution", "320x240"], "figures of --resolution 160x120, not 320x240"),
   (["--learner.model.actor-rnn-hidden", "0"], "another learner \\(differs in actor_rnn_hidden\\)"),
   (["--learner.ppo.horizon", "32", "--learner.ppo.seq-len", "32"], "differs in horizon, seq_len"),
-  (["--learner.critic-groups", "('proprio',)"], "differs in groups"),
+  (["--learner.critic-groups", "proprio"], "differs in groups"),
   (["--gpus", "0"], "--gpus 0: must be >= 1"),
   (["--gpu-memory", "-1"], "--gpu-memory -1 GB: must be > 0"),
   (["--learner.ppo.num-minibatches", "2", "--learner.ppo.minibatch-samples", "32"], "give one of them"),

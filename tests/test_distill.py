@@ -22,8 +22,8 @@ DEPTH, STEREO = "Disagg-Grasp-KukaAllegro-Depth", "Disagg-Grasp-KukaAllegro-Ster
 BLIND_RETURN = -6.2
 """About the best return per PixelReach episode (8 steps) of a policy that does not see the target."""
 TINY = ["--distill.student.model.actor-rnn-hidden", "16", "--distill.student.model.actor-rnn-layers", "1",
-        "--distill.student.model.actor-mlp", "16,", "--distill.student.model.conv-channels", "4,8",
-        "--distill.student.aux-mlp", "16,", "--distill.num-minibatches", "1"]
+        "--distill.student.model.actor-mlp", "16", "--distill.student.model.conv-channels", "4", "8",
+        "--distill.student.aux-mlp", "16", "--distill.num-minibatches", "1"]
 """A grasp student small enough for a CPU test."""
 
 
@@ -184,8 +184,8 @@ def depth_teacher(tmp_path_factory):
   code = main(["train", "--task", DEPTH, "--num-envs", "2", "--iterations", "1", "--resolution", "80x60",
                "--device", "cpu", "--log-dir", str(log_dir), "--learner.ppo.epochs", "1",
                "--learner.ppo.num-minibatches", "1", "--learner.model.actor-rnn-hidden", "16",
-               "--learner.model.critic-rnn-hidden", "16", "--learner.model.actor-mlp", "16,",
-               "--learner.model.critic-mlp", "16,", "--learner.model.conv-channels", "4,8"])
+               "--learner.model.critic-rnn-hidden", "16", "--learner.model.actor-mlp", "16",
+               "--learner.model.critic-mlp", "16", "--learner.model.conv-channels", "4", "8"])
   assert code == 0
   return log_dir / "last.pt"
 
@@ -224,8 +224,8 @@ def test_the_state_teacher_baseline_is_one_flag_apart(tmp_path):
   assert main(["train", "--task", "Disagg-Grasp-KukaAllegro-State", "--num-envs", "2", "--iterations", "1",
                "--device", "cpu", "--log-dir", str(teacher_dir), "--learner.ppo.epochs", "1",
                "--learner.ppo.num-minibatches", "1", "--learner.model.actor-rnn-hidden", "0",
-               "--learner.model.critic-rnn-hidden", "0", "--learner.model.actor-mlp", "16,",
-               "--learner.model.critic-mlp", "16,"]) == 0
+               "--learner.model.critic-rnn-hidden", "0", "--learner.model.actor-mlp", "16",
+               "--learner.model.critic-mlp", "16"]) == 0
   code = main(["distill", "--task", STEREO, "--teacher", str(teacher_dir / "last.pt"), "--num-envs", "2",
                "--iterations", "1", "--resolution", "80x60", "--device", "cpu", "--log-dir", str(log_dir),
                "--distill.horizon", "4", "--distill.seq-len", "4", *TINY])

@@ -26,7 +26,7 @@ def runs(tmp_path_factory):
 def test_plot_writes_a_png_of_two_runs_in_one_group(runs, capsys):
   out = runs / "figs" / "toy.png"
   code = main(["plot", str(runs / "toy/seed0"), str(runs / "toy/seed1"), "--out", str(out),
-               "--group", f"toy={runs}/toy/*", "--tags", "episode/return,adr/level,loss/value"])
+               "--group", f"toy={runs}/toy/*", "--tags", "episode/return", "adr/level", "loss/value"])
   assert code == 0, capsys.readouterr().err
   assert out.read_bytes()[:8] == PNG and out.stat().st_size > 5000
   assert str(out) in capsys.readouterr().out
@@ -60,7 +60,7 @@ def test_a_group_band_is_the_mean_and_min_max_over_its_runs():
 
 @pytest.mark.parametrize("args, message", [
     (["{runs}/empty"], "{runs}/empty: no TensorBoard event files"),
-    (["{runs}/toy/seed0", "--tags", "episode/return,nope/tag"], "--tags nope/tag: none of the runs logged it"),
+    (["{runs}/toy/seed0", "--tags", "episode/return", "nope/tag"], "--tags nope/tag: none of the runs logged it"),
     (["{runs}/toy/seed0", "--group", "dp={runs}/dp/*"], "--group dp={runs}/dp/*: matches none of the run"),
     (["{runs}/toy/seed0", "--group", "dp"], "--group dp: must be NAME=GLOB"),
 ])

@@ -9,6 +9,10 @@ import tyro
 
 from disagg.config import DistillCfg, EvalCfg, ExportCfg, PlanCfg, PlayCfg, PlotCfg, TrainCfg
 
+TYRO_FLAGS = (tyro.conf.AvoidSubcommands, tyro.conf.FlagConversionOff)
+"""mjlab's tyro flags without its Python syntax for collections: sequence flags take space-separated values
+(`--learner.model.actor-mlp 512 256 128`), as tyro's own, and the help shows them that way."""
+
 QUIET_ENV = "MJLAB_WARP_QUIET"
 """Set to 0 to see Warp report every kernel module it loads or compiles."""
 
@@ -114,10 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"disagg: command {shown}: must be one of {names}", file=sys.stderr)
     return 2
   cfg_type, run = COMMANDS[argv[0]]
-  import mjlab
+  import mjlab  # noqa: F401 (configures Warp before any kernel loads)
 
   _quiet_warp()
-  cfg = tyro.cli(cfg_type, args=argv[1:], prog=f"disagg {argv[0]}", config=mjlab.TYRO_FLAGS)
+  cfg = tyro.cli(cfg_type, args=argv[1:], prog=f"disagg {argv[0]}", config=TYRO_FLAGS)
   try:
     return run(cfg, argv[1:])
   except ValueError as err:

@@ -203,13 +203,18 @@ class DistillCfg(RunCfg):
     return self.teacher
 
   def resolved_task_cfg(self) -> GraspTaskCfg | None:
-    """The grasp-task config, also emitting the teacher's observation groups and the object position."""
+    """The grasp-task config, with the teacher's resolution, action space and task knobs where the command
+    line leaves them out, also emitting the teacher's observation groups and the object position."""
+    from disagg.from_checkpoint import say_taken, take_from_checkpoint
+    from disagg.rl.teacher import read_checkpoint
+
+    state = read_checkpoint(self.teacher_path())
+    say_taken("distill", take_from_checkpoint(self, state, self.teacher_path(), "--teacher", take_task=False),
+              self.teacher_path())
     cfg = super().resolved_task_cfg()
     if cfg is None:
       return None
-    from disagg.rl.teacher import read_checkpoint
-
-    groups = read_checkpoint(self.teacher_path())["groups"]["actor"]
+    groups = state["groups"]["actor"]
     wanted = (*cfg.extra_obs, *(g for g in ("depth", "object") if g in groups), self.distill.student.aux_group)
     cfg.extra_obs = tuple(dict.fromkeys(g for g in wanted if g in EXTRA_OBS))
     return cfg
@@ -265,12 +270,12 @@ class PlotCfg:
   """`disagg train --log-dir` folders to plot."""
   out: Path = Path("plot.png")
   """The PNG to write."""
-  group: str = ""
-  """Comma-separated NAME=GLOB: the runs whose path matches GLOB form group NAME (e.g.
-  dp=runs/*/dp/*,disagg=runs/*/disagg/*); a run no group takes is a group of its own; one two take is refused."""
-  tags: str | None = None
-  """Comma-separated scalar tags to plot, one panel each (default: success/instant,episode/return,adr/level,
-  skipping with a note those no run logged; a tag given here that no run logged is refused)."""
+  group: tuple[str, ...] = ()
+  """NAME=GLOB entries: the runs whose path matches GLOB form group NAME (e.g. dp=runs/*/dp/*
+  disagg=runs/*/disagg/*); a run no group takes is a group of its own; one two take is refused."""
+  tags: tuple[str, ...] | None = None
+  """Scalar tags to plot, one panel each (default: success/instant episode/return adr/level, skipping with a
+  note those no run logged; a tag given here that no run logged is refused)."""
   title: str = ""
   """Figure title (default: what the line and the band show)."""
 

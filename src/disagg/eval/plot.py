@@ -19,7 +19,7 @@ from disagg.config import PlotCfg
 from disagg.eval.logs import read_scalars
 
 ENV_STEPS = "perf/env_steps"
-DEFAULT_TAGS = "success/instant,episode/return,adr/level"
+DEFAULT_TAGS = ("success/instant", "episode/return", "adr/level")
 """The panels `disagg plot` draws when --tags is not given (those no run logged are left out)."""
 GRID_POINTS = 200
 """Points of the common env-step grid a group's runs are interpolated onto."""
@@ -51,10 +51,6 @@ def load_run(run: Path, tags: tuple[str, ...]) -> dict[str, tuple[np.ndarray, np
       x, y = zip(*sorted(points))
       curves[tag] = (np.asarray(x, dtype=float), np.asarray(y, dtype=float))
   return curves
-
-
-def _split(text: str) -> tuple[str, ...]:
-  return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
 def group_runs(runs: list[Path], groups: tuple[str, ...]) -> dict[str, list[Path]]:
@@ -98,11 +94,11 @@ def run_plot(cfg: PlotCfg) -> Path:
   out = Path(cfg.out)
   if out.suffix.lower() != ".png":
     raise ValueError(f"--out {out}: must be a .png file")
-  tags = _split(DEFAULT_TAGS if cfg.tags is None else cfg.tags)
+  tags = DEFAULT_TAGS if cfg.tags is None else tuple(cfg.tags)
   if not tags:
-    raise ValueError(f"--tags {cfg.tags!r}: give one or more scalar tags (e.g. success/instant,adr/level)")
+    raise ValueError("--tags (none): give one or more scalar tags (e.g. --tags success/instant adr/level)")
   runs = [Path(r) for r in cfg.run_dirs]
-  members = group_runs(runs, _split(cfg.group))
+  members = group_runs(runs, tuple(cfg.group))
   loaded = {run: load_run(run, tags) for run in runs}
   missing = [tag for tag in tags if not any(tag in curves for curves in loaded.values())]
   if cfg.tags is not None and missing:
@@ -112,7 +108,7 @@ def run_plot(cfg: PlotCfg) -> Path:
           file=sys.stderr)
     tags = [tag for tag in tags if tag not in missing]
   if not tags:
-    raise ValueError(f"none of the runs logged any of the default tags ({DEFAULT_TAGS}): name some with --tags")
+    raise ValueError(f"none of the runs logged any of the default tags ({' '.join(DEFAULT_TAGS)}): name some with --tags")
 
   import matplotlib
 
