@@ -59,13 +59,28 @@ def test_train_resumes_from_its_last_checkpoint(run, capsys):
   assert torch.load(run / "last.pt", weights_only=False)["iteration"] == 3
 
 
-def test_play_runs_a_checkpoint_and_reports_success(run, tmp_path, capsys):
+def test_play_runs_a_checkpoint_at_its_own_resolution_and_reports_success(run, tmp_path, capsys):
   out = tmp_path / "play"
-  code = main(["play", "--task", DEPTH, "--num-envs", "8", "--steps", "3", "--resolution", "80x60",
-               "--device", "cpu", "--checkpoint", str(run / "model_2.pt"), "--out", str(out)])
+  code = main(["play", "--num-envs", "2", "--steps", "3", "--device", "cpu", "--checkpoint", str(run / "model_2.pt"),
+               "--out", str(out)])
   assert code == 0
-  assert "success rate" in capsys.readouterr().out
+  printed = capsys.readouterr().out
+  assert f"play: from {run / 'model_2.pt'}: --resolution 80x60" in printed and "success rate" in printed
   assert (out / "video.mp4").stat().st_size > 0
+
+
+def test_eval_of_an_80x60_policy_needs_no_task_flags_and_refuses_a_contradicting_one(run, tmp_path, capsys):
+  out, ckpt = tmp_path / "eval", run / "last.pt"
+  assert main(["eval", "--checkpoint", str(ckpt), "--resolution", "160x120", "--out", str(out)]) == 2
+  assert f"--resolution 160x120: --checkpoint {ckpt} was trained with --resolution 80x60" in capsys.readouterr().err
+  assert main(["eval", "--checkpoint", str(ckpt), "--task", "Disagg-Grasp-KukaAllegro-State", "--out", str(out)]) == 2
+  assert f"--task Disagg-Grasp-KukaAllegro-State: --checkpoint {ckpt} was trained on {DEPTH}" in capsys.readouterr().err
+  assert not out.exists()
+  # short episodes (a task knob the user gives wins over the checkpoint's) keep this CPU test fast
+  assert main(["eval", "--checkpoint", str(ckpt), "--device", "cpu", "--num-envs", "2", "--episodes", "2",
+               "--env.episode-length-s", "0.1", "--out", str(out)]) == 0
+  assert "--resolution 80x60" in capsys.readouterr().out
+  assert json.loads((out / "results.json").read_text())["episodes"] == 2
 
 
 def test_missing_checkpoint_is_refused(tmp_path, capsys):

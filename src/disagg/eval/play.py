@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from disagg.config import PlayCfg, ViewCfg, resolve_device
 from disagg.eval import frames as fr
+from disagg.from_checkpoint import say_taken, take_from_checkpoint
 from disagg.tasks.grasp.cameras import VIEWER_CAMERA
 
 
@@ -106,12 +107,18 @@ class Recorder:
 
 
 def check_view_cfg(cfg: ViewCfg, checkpoint: Path | None, command: str):
-  """The grasp-task config of a play or eval run, after refusing what it cannot run."""
+  """The grasp-task config of a play or eval run, after refusing what it cannot run; the task, resolution,
+  action space and task knobs the command line leaves out come from the checkpoint (and are said)."""
+  if checkpoint is not None:
+    if not Path(checkpoint).is_file():
+      raise ValueError(f"--checkpoint {checkpoint}: no such checkpoint")
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict):
+      raise ValueError(f"--checkpoint {checkpoint}: not a disagg checkpoint")
+    say_taken(command, take_from_checkpoint(cfg, state, checkpoint, "--checkpoint"), checkpoint)
   task = cfg.resolved_task_cfg()
   if task is None:
     raise ValueError(f"--task {cfg.task}: {command} runs the grasp tasks")
-  if checkpoint is not None and not Path(checkpoint).is_file():
-    raise ValueError(f"--checkpoint {checkpoint}: no such checkpoint")
   if cfg.actions == "oracle" and task.action != "palm":
     raise ValueError(f"--actions oracle drives the palm action space: --action {task.action} is not 'palm'")
   return task

@@ -165,15 +165,16 @@ class Learner:
   """Owns the policy, the storage and PPO; drives an env group."""
 
   def __init__(self, envs, cfg: LearnerCfg, device, seed: int = 0, collective=None,
-               env_offset: int = 0, total_envs: int | None = None, task: str | None = None) -> None:
+               env_offset: int = 0, total_envs: int | None = None, task: str | None = None,
+               task_cfg: dict | None = None) -> None:
     """Data-parallel learners pass their `collective` and where their envs sit among all learners' envs
     (`env_offset`, `total_envs`): action noise is drawn for all envs and sliced, so any split of the envs
-    over learners samples the same noise. `task`: the task's name, kept in checkpoints (a distillation
-    checks its teacher's)."""
+    over learners samples the same noise. `task`: the task's name, and `task_cfg`: its config (as
+    `asdict`), kept in checkpoints (a distillation checks its teacher's; play and eval take their settings)."""
     if not isinstance(envs, EnvGroup):
       raise TypeError(f"{type(envs).__name__} is not an env group: subclass disagg.envs.spec.EnvGroup "
                       f"(spec, reset(), step(); send/receive come with it)")
-    self.envs, self.cfg, self.device, self.task = envs, cfg, torch.device(device), task
+    self.envs, self.cfg, self.device, self.task, self.task_cfg = envs, cfg, torch.device(device), task, task_cfg
     self.collective = collective
     self.env_offset = env_offset
     self.total_envs = total_envs or envs.spec.num_envs
@@ -340,7 +341,7 @@ class Learner:
                       "starts": self.starts.clone()}, "env": env_state,
             "curriculum": curriculum, "adr": self.adr.state_dict(), "spec": self.envs.spec.to_dict(),
             "groups": {"actor": self.policy.actor_groups, "critic": self.policy.critic_groups},
-            "config": asdict(self.cfg), "task": self.task}
+            "config": asdict(self.cfg), "task": self.task, "task_cfg": self.task_cfg}
 
   def save(self, path: Path) -> None:
     atomic_save(self.state_dict(), path)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -75,7 +76,8 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
   if envs is None:
     envs = make_env_group(cfg.task, cfg.num_envs, device, cfg.seed, task_cfg=task_cfg)
   learner = Learner(envs, cfg.resolved_learner_cfg(), device, seed=cfg.seed, collective=collective,
-                    env_offset=env_offset, total_envs=total_envs, task=cfg.task)
+                    env_offset=env_offset, total_envs=total_envs, task=cfg.task,
+                    task_cfg=asdict(task_cfg) if task_cfg is not None else None)
   if cfg.resume is not None:
     learner.load(cfg.resume)
     print(f"[disagg] resumed {cfg.resume} at iteration {learner.iteration}")
