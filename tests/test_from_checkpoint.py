@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from disagg.config import DistillCfg, EvalCfg
-from disagg.from_checkpoint import take_from_checkpoint, task_cfg_from_dict, trained_task_cfg
+from disagg.envs.from_checkpoint import take_from_checkpoint, task_cfg_from_dict, trained_task_cfg
 from disagg.tasks.grasp import GraspTaskCfg
 
 DEPTH, STATE, RGB = "Disagg-Grasp-KukaAllegro-Depth", "Disagg-Grasp-KukaAllegro-State", "Disagg-Grasp-KukaAllegro-StereoRGB"

@@ -45,9 +45,9 @@ def test_gpu_check_refuses_cuda_without_a_gpu():
 def test_the_gpu_mode_command_lines_are_accepted_by_disagg_train(monkeypatch, tmp_path):
   """Parsed and checked as `disagg train` does, on a faked one-GPU machine: every run the full check starts on
   cuda:0 (training, the sim + learner pair, their resumes) is accepted, and needs that GPU."""
-  import mjlab
   import tyro
 
+  from disagg.cli import TYRO_FLAGS
   from disagg.config import TrainCfg
   from disagg.rl.train import check_train_cfg
   from disagg.runtime.topology import backend, layout
@@ -60,7 +60,7 @@ def test_the_gpu_mode_command_lines_are_accepted_by_disagg_train(monkeypatch, tm
   cfgs = []
   for cmd in commands:
     assert cmd[1:4] == ["-m", "disagg.cli", "train"]
-    cfgs.append(tyro.cli(TrainCfg, args=cmd[4:], config=mjlab.TYRO_FLAGS))
+    cfgs.append(tyro.cli(TrainCfg, args=cmd[4:], config=TYRO_FLAGS))
     with pytest.raises(ValueError, match="--device cuda:0: no GPU is visible here"):
       check_train_cfg(cfgs[-1])
   monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)

@@ -65,10 +65,10 @@ clipped, scored unclipped) pulls its best mean outward, past the target (benchma
 runs seeds 0-4)."""
 
 
-@pytest.mark.parametrize("seed", [0, 2])
-def test_ppo_solves_pixel_reach_which_needs_the_cnn(seed):
+def test_ppo_solves_pixel_reach_which_needs_the_cnn():
+  # one learner seed keeps the suite short; benchmarks/pixel_reach_seeds.py runs seeds 0-4
   envs = PixelReachEnvs(256, seed=0)
-  final = _train(envs, LearnerCfg(ppo=PIXEL_REACH_PPO, model=small_model()), 40, seed=seed)
+  final = _train(envs, LearnerCfg(ppo=PIXEL_REACH_PPO, model=small_model()), 40, seed=0)
   assert final > -3.0, f"an image-blind policy scores about -6.1 per 8-step episode; got {final:.3f}"
 
 

@@ -205,7 +205,7 @@ class DistillCfg(RunCfg):
   def resolved_task_cfg(self) -> GraspTaskCfg | None:
     """The grasp-task config, with the teacher's resolution, action space and task knobs where the command
     line leaves them out, also emitting the teacher's observation groups and the object position."""
-    from disagg.from_checkpoint import say_taken, take_from_checkpoint
+    from disagg.envs.from_checkpoint import say_taken, take_from_checkpoint
     from disagg.rl.teacher import read_checkpoint
 
     state = read_checkpoint(self.teacher_path())

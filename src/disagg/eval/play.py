@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from disagg.config import PlayCfg, ViewCfg, resolve_device
 from disagg.eval import frames as fr
-from disagg.from_checkpoint import say_taken, take_from_checkpoint
+from disagg.envs.from_checkpoint import say_taken, take_from_checkpoint
 from disagg.tasks.grasp.cameras import VIEWER_CAMERA
 
 

@@ -1,0 +1,88 @@
+"""The docs cannot drift from the CLI: every `disagg ...` command shown in README.md and docs/ parses with
+the command's real parser (every flag known, every value of its type and accepted by the configs' checks),
+every command's --help prints, the cheap ones run for real, and the README stays short."""
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+import tyro
+
+from disagg.cli import COMMANDS, TYRO_FLAGS, main
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+README_MAX_LINES = 150
+PLACEHOLDER = re.compile(r"<[^>]*>|^\.\.\.$|^[A-Z]+$")
+"""Tokens that stand for a value the reader fills in (`<res>`, `...`, `K`, `HOST`): such a command is only
+checked for its command name."""
+RUN_FOR_REAL = ("plan --from",)
+"""Commands cheap enough on a CPU to run (they replay saved figures)."""
+
+
+def _code_lines(text: str) -> list[str]:
+  """The lines of fenced code blocks, continuation lines (`\\`) joined, comments dropped."""
+  lines, block, held = [], False, ""
+  for line in text.splitlines():
+    if line.startswith("```"):
+      block, held = not block, ""
+      continue
+    if not block:
+      continue
+    line = held + line.strip()
+    if line.endswith("\\"):
+      held = line[:-1] + " "
+      continue
+    held = ""
+    lines.append(line)
+  return lines
+
+
+def shown_commands() -> list[tuple[str, list[str]]]:
+  """(page and command, argv after `disagg`) of every `disagg` command in a code block or an inline span."""
+  found = []
+  for page in PAGES:
+    text = page.read_text()
+    spans = re.findall(r"`(disagg [^`]+)`", re.sub(r"```.*?```", "", text, flags=re.S))
+    for line in _code_lines(text) + spans:
+      if not line.startswith("disagg "):
+        continue
+      argv = shlex.split(line, comments=True)[1:]
+      found.append((f"{page.name}: {line}", argv))
+  return found
+
+
+COMMANDS_SHOWN = shown_commands()
+
+
+def test_the_docs_show_every_command_and_the_readme_is_short():
+  assert {argv[0] for _, argv in COMMANDS_SHOWN if argv} >= set(COMMANDS)
+  assert len((ROOT / "README.md").read_text().splitlines()) <= README_MAX_LINES
+
+
+@pytest.mark.parametrize("where, argv", COMMANDS_SHOWN, ids=[w for w, _ in COMMANDS_SHOWN])
+def test_a_shown_command_parses(where, argv):
+  assert argv and argv[0] in COMMANDS, f"{where}: unknown command"
+  flags = argv[1:]
+  if "--help" in flags or any(PLACEHOLDER.search(token) for token in flags):
+    return  # the command's name is checked; its help is checked below
+  cfg_type, _ = COMMANDS[argv[0]]
+  try:
+    tyro.cli(cfg_type, args=flags, prog=f"disagg {argv[0]}", config=TYRO_FLAGS)
+  except SystemExit as err:
+    pytest.fail(f"{where}: does not parse (exit {err.code})")
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_command_prints_its_help(command, capsys):
+  with pytest.raises(SystemExit) as err:
+    main([command, "--help"])
+  assert err.value.code == 0 and f"disagg {command}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("where, argv", [(w, a) for w, a in COMMANDS_SHOWN if " ".join(a).startswith(RUN_FOR_REAL)])
+def test_a_cheap_shown_command_runs(where, argv, monkeypatch, capsys):
+  monkeypatch.chdir(ROOT)
+  assert main(argv) == 0, where
+  assert "data parallel" in capsys.readouterr().out
