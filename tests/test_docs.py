@@ -17,8 +17,8 @@ README_MAX_LINES = 150
 PLACEHOLDER = re.compile(r"<[^>]*>|^\.\.\.$|^[A-Z]+$")
 """Tokens that stand for a value the reader fills in (`<res>`, `...`, `K`, `HOST`): such a command is only
 checked for its command name."""
-RUN_FOR_REAL = ("plan --from",)
-"""Commands cheap enough on a CPU to run (they replay saved figures)."""
+RUN_FOR_REAL = "plan --from benchmarks/figures/"
+"""Commands cheap enough on a CPU to run: plans that replay the figures saved in the repository."""
 
 
 def _code_lines(text: str) -> list[str]:
@@ -58,12 +58,15 @@ COMMANDS_SHOWN = shown_commands()
 
 def test_the_docs_show_every_command_and_the_readme_is_short():
   assert {argv[0] for _, argv in COMMANDS_SHOWN if argv} >= set(COMMANDS)
+  assert [w for w, a in COMMANDS_SHOWN if " ".join(a).startswith(RUN_FOR_REAL)], "no cheap command to run"
   assert len((ROOT / "README.md").read_text().splitlines()) <= README_MAX_LINES
 
 
 @pytest.mark.parametrize("where, argv", COMMANDS_SHOWN, ids=[w for w, _ in COMMANDS_SHOWN])
 def test_a_shown_command_parses(where, argv):
-  assert argv and argv[0] in COMMANDS, f"{where}: unknown command"
+  if PLACEHOLDER.search(argv[0]):
+    return  # `disagg <command> --help`: any command
+  assert argv[0] in COMMANDS, f"{where}: unknown command"
   flags = argv[1:]
   if "--help" in flags or any(PLACEHOLDER.search(token) for token in flags):
     return  # the command's name is checked; its help is checked below
@@ -81,8 +84,9 @@ def test_every_command_prints_its_help(command, capsys):
   assert err.value.code == 0 and f"disagg {command}" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("where, argv", [(w, a) for w, a in COMMANDS_SHOWN if " ".join(a).startswith(RUN_FOR_REAL)])
+@pytest.mark.parametrize("where, argv", [(w, a) for w, a in COMMANDS_SHOWN if " ".join(a).startswith(RUN_FOR_REAL)
+                                         and not any(PLACEHOLDER.search(t) for t in a)])
 def test_a_cheap_shown_command_runs(where, argv, monkeypatch, capsys):
   monkeypatch.chdir(ROOT)
   assert main(argv) == 0, where
-  assert "data parallel" in capsys.readouterr().out
+  assert "| 3+1 |" in capsys.readouterr().out
