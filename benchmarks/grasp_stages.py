@@ -1,0 +1,111 @@
+"""Where does a grasp policy stop? The share of episodes that get as far as each stage of the grasp.
+
+One episode per world, the env as trained (`disagg eval`'s: randomization at `--adr`, episodes ending on
+time-out, held success or the object leaving the workspace), with a checkpoint's policy, or the scripted
+grasp / random actions as references. Per episode it records, over its steps:
+
+  reach    the farthest palm/fingertip point within --reach-m of the object centre (the reach term's distance)
+  contact  a fingertip pressing (> --contact-n N) while the hand is within --reach-m of the object
+  lift     the object --lift-m above where it rested after landing (its lowest height in the first second)
+  carry    the object within --carry-m of the goal
+  success  the object within the success threshold of the goal (`success/instant`'s flag)
+
+and prints the share of episodes reaching each stage, with the median closest hand distance and the median
+highest lift.
+
+  python benchmarks/grasp_stages.py --checkpoint docs/grasp_learning/run/last.pt --num-envs 16
+  python benchmarks/grasp_stages.py --task Disagg-Grasp-KukaAllegro-State --actions oracle --num-envs 16
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+STAGES = ("reach", "contact", "lift", "carry", "success")
+SETTLE_S = 1.0
+"""The object's resting height is its lowest in the episode's first second (it is dropped onto the table)."""
+
+
+def measure(args: argparse.Namespace) -> dict:
+  from disagg.config import EvalCfg
+  from disagg.envs import LocalEnvs
+  from disagg.eval.evaluate import adr_progress
+  from disagg.eval.play import Actor, build_view_env, check_view_cfg
+  from disagg.tasks.grasp import mdp
+  from disagg.tasks.grasp.env_cfg import FINGERTIP_SENSOR
+
+  cfg = EvalCfg(task=args.task, checkpoint=args.checkpoint, actions="policy" if args.checkpoint else args.actions,
+                num_envs=args.num_envs, device=args.device, seed=args.seed, episodes=args.num_envs)
+  if args.objects is not None:
+    cfg.env.objects.num_objects = args.objects
+  task = check_view_cfg(cfg, cfg.checkpoint, "grasp_stages")
+  env, _ = build_view_env(cfg, task, play=False)
+  env.set_adr_progress(adr_progress(args.adr, None))
+  envs = LocalEnvs(env)
+  actor = Actor(cfg, envs, env, task, cfg.checkpoint)
+  goal = task.table.goal
+  n, device = cfg.num_envs, envs.device
+  settle_steps = round(SETTLE_S / env.step_dt)
+  live = torch.ones(n, dtype=torch.bool, device=device)  # [N] still in its first episode
+  reached = {s: torch.zeros(n, dtype=torch.bool, device=device) for s in STAGES}
+  closest = torch.full((n,), float("inf"), device=device)  # [N] m
+  rest = torch.full((n,), float("inf"), device=device)  # [N] resting height, m
+  highest = torch.zeros(n, device=device)  # [N] highest lift above rest, m
+  obs = envs.reset()
+  for step in tqdm(range(envs.spec.episode_length), desc="grasp stages", unit="step"):
+    batch = envs.step(actor(obs))
+    actor.observe(batch)
+    obs = batch.obs
+    d_hand = mdp._hand_distance(env)  # [N] after the step (for a world just reset: its new episode's: masked)
+    z = mdp.object_pos(env)[:, 2]
+    d_goal = mdp._goal_distance(env, goal)
+    force = env.scene[FINGERTIP_SENSOR].data.force.norm(dim=-1).amax(dim=-1)  # [N] largest fingertip force, N
+    now = live & ~batch.done
+    if step < settle_steps:
+      rest = torch.where(now, torch.minimum(rest, z), rest)
+    lift = torch.where(torch.isfinite(rest), z - rest, torch.zeros_like(z))
+    closest = torch.where(now, torch.minimum(closest, d_hand), closest)
+    highest = torch.where(now & (step >= settle_steps), torch.maximum(highest, lift), highest)
+    reached["reach"] |= now & (d_hand <= args.reach_m)
+    reached["contact"] |= now & (d_hand <= args.reach_m) & (force > args.contact_n)
+    reached["lift"] |= now & (step >= settle_steps) & (lift >= args.lift_m)
+    reached["carry"] |= now & (d_goal <= args.carry_m)
+    reached["success"] |= live & batch.success  # the step's own flag, before any reset
+    live &= ~batch.done
+    if not bool(live.any()):
+      break
+  return {"source": f"policy {cfg.checkpoint}" if cfg.checkpoint else f"{cfg.actions} actions", "episodes": n,
+          "adr": args.adr, **{s: float(reached[s].float().mean()) for s in STAGES},
+          "closest_hand_m": float(closest.median()), "highest_lift_m": float(highest.median())}
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--checkpoint", type=Path, default=None, help="a policy (its task settings are taken)")
+  parser.add_argument("--actions", choices=("oracle", "random", "zero"), default="oracle",
+                      help="without --checkpoint: the scripted grasp, random or zero actions")
+  parser.add_argument("--task", default="Disagg-Grasp-KukaAllegro-Depth", help="(a checkpoint's is taken)")
+  parser.add_argument("--num-envs", type=int, default=16, help="worlds, one episode each")
+  parser.add_argument("--objects", type=int, default=None, help="procedural objects (a checkpoint's is taken)")
+  parser.add_argument("--adr", default="0", help="randomization ranges: an ADR progress in [0, 1] or 'terminal'")
+  parser.add_argument("--reach-m", type=float, default=0.1)
+  parser.add_argument("--contact-n", type=float, default=1.0)
+  parser.add_argument("--lift-m", type=float, default=0.05)
+  parser.add_argument("--carry-m", type=float, default=0.2)
+  parser.add_argument("--device", default="cpu")
+  parser.add_argument("--seed", type=int, default=0)
+  args = parser.parse_args()
+  if args.num_envs < 1:
+    parser.error(f"--num-envs {args.num_envs}: must be >= 1")
+  r = measure(args)
+  print(f"\n{r['source']}, {r['episodes']} episodes at ADR {r['adr']}: "
+        + ", ".join(f"{s} {r[s]:.2f}" for s in STAGES)
+        + f"; median closest hand {r['closest_hand_m'] * 100:.1f} cm, median highest lift {r['highest_lift_m'] * 100:.1f} cm")
+
+
+if __name__ == "__main__":
+  main()
