@@ -1,6 +1,9 @@
 """Student learner bytes per env in distillation: the buffer (uint8 stereo pairs, float labels, LSTM states at
 sequence starts) plus one mini-batch (gather its sequences, forward and backward of the student over its
-L x B frames of both views), measured as a peak, for the default (paper-sized CNN) and ResNet-18 encoders.
+L x B frames of both views), measured as a peak, for the default (DextrAH-RGB's stereo ResNet-18 +
+transformer), the paper-sized CNN and the GroupNorm ResNet-18 encoders. `--schedule step` measures
+DextrAH-RGB's update instead: no buffer, one step of all N envs forward and backward (horizon 1, one
+mini-batch), so the per-env cost is the slope alone.
 
 The method is `benchmarks/learner_memory.py`'s: on CUDA `torch.cuda.max_memory_allocated` above what is
 allocated before the step; on CPU a fresh process per setting reads its peak resident memory (VmHWM, reset
@@ -10,7 +13,8 @@ mini-batch sizes (weights, gradients, Adam's moments, allocator pools and the li
 intercept is printed as the fixed part. A learner of N envs in M mini-batches then holds, per env,
 buffer / N + slope / M.
 
-  python benchmarks/distill_memory.py                        # CPU, 160x120, cnn and resnet18
+  python benchmarks/distill_memory.py                        # CPU, 160x120, dextrah, cnn and resnet18
+  python benchmarks/distill_memory.py --schedule step --encoders dextrah
   python benchmarks/distill_memory.py --device cuda
 """
 
@@ -113,7 +117,10 @@ def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--device", default="cpu")
   parser.add_argument("--resolution", default="160x120", choices=list(RESOLUTIONS))
-  parser.add_argument("--encoders", nargs="+", default=["cnn", "resnet18"], choices=["cnn", "resnet18"])
+  parser.add_argument("--encoders", nargs="+", default=["dextrah", "cnn", "resnet18"],
+                      choices=["dextrah", "cnn", "resnet18"])
+  parser.add_argument("--schedule", default="buffer", choices=["buffer", "step"],
+                      help="step: DextrAH-RGB's update (no buffer; --horizon 1 --num-minibatches 1 implied)")
   parser.add_argument("--sizes", type=int, nargs=2, default=(2, 4), help="mini-batch envs of the slope")
   parser.add_argument("--num-minibatches", type=int, default=4)
   parser.add_argument("--horizon", type=int, default=16)
@@ -126,14 +133,18 @@ def main() -> None:
     print(json.dumps(run_child(**json.loads(args.child))))
     return
   small, large = args.sizes
+  if args.schedule == "step":
+    args.horizon, args.num_minibatches = 1, 1
   if not 1 <= small < large:
     raise SystemExit(f"--sizes {small} {large}: need 1 <= small < large")
   device = "cuda:0" if args.device == "cuda" else args.device
   where = torch.cuda.get_device_name(0) if device.startswith("cuda") else \
     f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
   method = "max_memory_allocated" if device.startswith("cuda") else "peak RSS above the step's baseline, a fresh process per setting"
-  print(f"student learner MiB per env on {where} ({method}); {args.resolution} stereo RGB (uint8), horizon "
-        f"{args.horizon}, the student's default sizes (2 x 1024 LSTM, MLP [512, 512, 256]); slope over mini-batches "
+  model = StudentCfg().model
+  print(f"student learner MiB per env on {where} ({method}); {args.resolution} stereo RGB (uint8), {args.schedule} "
+        f"schedule, horizon {args.horizon}, the student's default sizes ({model.actor_rnn_layers} x "
+        f"{model.actor_rnn_hidden} LSTM, MLP {list(model.actor_mlp)}); slope over mini-batches "
         f"of {small} and {large} envs; total = buffer / N + mini-batch slope / {args.num_minibatches}; "
         f"encoder chunk {args.encoder_chunk or 'default'}")
   print("| encoder | buffer per env | mini-batch per env (slope) | total per env | mini-batch fixed | weights + Adam |")
@@ -142,7 +153,7 @@ def main() -> None:
     rows = [measure(encoder, args.resolution, b * args.num_minibatches, b, args.horizon, device, args.encoder_chunk)
             for b in (small, large)]
     slope = (rows[1]["minibatch_peak_bytes"] - rows[0]["minibatch_peak_bytes"]) / (large - small)
-    storage = rows[0]["storage_bytes"] / rows[0]["envs"]
+    storage = rows[0]["storage_bytes"] / rows[0]["envs"] if args.schedule == "buffer" else 0.0
     fixed = rows[0]["minibatch_peak_bytes"] - slope * small
     print(f"| {encoder} | {storage / MIB:.3f} | {slope / MIB:.3f} | {(storage + slope / args.num_minibatches) / MIB:.3f} "
           f"| {fixed / MIB:.0f} | {rows[0]['weights_bytes'] / MIB:.0f} |", flush=True)

@@ -21,10 +21,12 @@ TOY = "Disagg-Toy-PixelReachDistill"
 DEPTH, STEREO = "Disagg-Grasp-KukaAllegro-Depth", "Disagg-Grasp-KukaAllegro-StereoRGB"
 BLIND_RETURN = -6.2
 """About the best return per PixelReach episode (8 steps) of a policy that does not see the target."""
-TINY = ["--distill.student.model.actor-rnn-hidden", "16", "--distill.student.model.actor-rnn-layers", "1",
+TINY = ["--distill.student.encoder", "cnn", "--distill.student.model.actor-rnn-hidden", "16", "--distill.student.model.actor-rnn-layers", "1",
         "--distill.student.model.actor-mlp", "16,", "--distill.student.model.conv-channels", "4,8",
         "--distill.student.aux-mlp", "16,", "--distill.num-minibatches", "1"]
 """A grasp student small enough for a CPU test."""
+TOY_STUDENT = {k: v for k, v in TOY_MODEL.items() if not k.startswith("critic_")}
+"""The toys' network as a student's (it has no critic)."""
 
 
 def scripted_teacher(path: Path, task: str = TOY, env=None) -> Path:
@@ -90,7 +92,7 @@ def test_toy_student_reaches_its_teachers_return_and_learns_the_object_position(
 
 
 def _distiller(teacher: Path, seed: int = 7) -> Distiller:
-  cfg = DistillerCfg(student=StudentCfg(model=ModelCfg(**TOY_MODEL), aux_mlp=(16,)), horizon=8, seq_len=4,
+  cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=ModelCfg(**TOY_STUDENT), aux_mlp=(16,)), horizon=8, seq_len=4,
                      num_minibatches=2, learning_rate=1e-3, warmup_iterations=1, mix_iterations=2)
   return Distiller(PixelReachDistillEnvs(16, seed=3), cfg, load_teacher(teacher, "cpu"), "cpu", TOY, seed=seed)
 
@@ -126,13 +128,14 @@ def test_deploy_step_of_teacher_and_student(tmp_path):
   """The method export relies on: action mean, the actor's new LSTM state, and the object position."""
   env = PixelReachDistillEnvs(3)
   obs = env.reset()
-  student = Student(env.spec, StudentCfg(model=ModelCfg(**TOY_MODEL)), ("proprio", "stereo_rgb"), 3)
+  student = Student(env.spec, StudentCfg(encoder="cnn", model=ModelCfg(**TOY_STUDENT)), ("proprio", "stereo_rgb"), 3)
   mean, (h, c), extra = student.deploy_step(obs, student.initial_state(3, "cpu"), torch.ones(3, dtype=torch.bool))
   assert mean.shape == (3, 2) and h.shape == (1, 3, 64) and extra["object_pos"].shape == (3, 3)
   policy = load_teacher(scripted_teacher(tmp_path / "t.pt"), "cpu").policy
   mean, _, extra = policy.deploy_step(obs, policy.actor_core.initial_state(3, "cpu"), torch.ones(3, dtype=torch.bool))
   assert torch.allclose(mean, obs["object"]) and extra == {}
-  resnet = Student(env.spec, StudentCfg(encoder="resnet18", model=ModelCfg(**TOY_MODEL)), ("proprio", "stereo_rgb"), 3)
+  sizes = {k: v for k, v in TOY_STUDENT.items() if k != "conv_channels"}
+  resnet = Student(env.spec, StudentCfg(encoder="resnet18", model=ModelCfg(**sizes)), ("proprio", "stereo_rgb"), 3)
   left_only = {**obs, "stereo_rgb": obs["stereo_rgb"].clone()}
   left_only["stereo_rgb"][:, 1] = 0
   assert sum(p.numel() for p in resnet.encoders.parameters()) > 11_000_000  # one ResNet-18 for both views
@@ -171,7 +174,7 @@ def test_bad_input_is_refused_before_anything_is_written(tmp_path, capsys):
   err = _refused(capsys, tmp_path, "--teacher", str(teacher), "--distill.student.image-size", "80x60")
   assert "--distill.student.image-size 80x60: the cameras render 16x16" in err
   student = tmp_path / "student.pt"
-  Distiller(PixelReachDistillEnvs(4), DistillerCfg(student=StudentCfg(model=ModelCfg(**TOY_MODEL)), num_minibatches=1),
+  Distiller(PixelReachDistillEnvs(4), DistillerCfg(student=StudentCfg(encoder="cnn", model=ModelCfg(**TOY_STUDENT)), num_minibatches=1),
             load_teacher(teacher, "cpu"), "cpu", TOY).save(student)
   err = _refused(capsys, tmp_path, "--teacher", str(student))
   assert "a student checkpoint" in err

@@ -115,7 +115,7 @@ def max_diff(got: list[dict], want: list[dict]) -> dict[str, float]:
 def make_student_checkpoint(path) -> Student:
   """A stereo student saved in `disagg distill`'s checkpoint layout, its normalizer far from the identity."""
   torch.manual_seed(3)
-  cfg = StudentCfg(model=ModelCfg(conv_channels=(4, 8), embedding_dim=8, actor_rnn_hidden=16, actor_rnn_layers=2,
+  cfg = StudentCfg(encoder="cnn", model=ModelCfg(conv_channels=(4, 8), embedding_dim=8, actor_rnn_hidden=16, actor_rnn_layers=2,
                                   actor_mlp=(16,)), aux_mlp=(16,))
   student = Student(SPEC, cfg, STUDENT_ACTOR, aux_dim=3)
   with torch.no_grad():

@@ -15,6 +15,7 @@ from disagg.capacity.plan import GpuCosts
 from disagg.rl.distill import DistillerCfg
 from disagg.rl.learner import LearnerCfg
 from disagg.rl.models import ModelCfg
+from disagg.rl.student import StudentCfg
 from disagg.runtime.topology import TopologyCfg, check_device
 from disagg.tasks.grasp import GraspTaskCfg
 from disagg.tasks.grasp.env_cfg import EVAL_HOLD_S, EXTRA_OBS, TRAIN_HOLD_S
@@ -156,16 +157,18 @@ class RunCfg(TaskSelect):
   """Simulator and learner ranks, devices, timeouts (flags --sims, --learners, --step-timeout, ...)."""
 
 
-def _toy_model(task: str, model: ModelCfg) -> ModelCfg:
+def _toy_model(task: str, model: ModelCfg, default: ModelCfg | None = None, critic: bool = True) -> ModelCfg:
   """`model` with the task's own network defaults (the toys' small ones) in every field left at its global
-  default (a field set to the global default's value counts as left)."""
+  default `default` (a field set to the default's value counts as left); `critic` False leaves the critic
+  fields out (a student has none)."""
   from disagg.tasks.toy import TOY_MODEL, TOY_TASKS
 
   if task not in TOY_TASKS:
     return model
-  default = ModelCfg()
+  default = default or ModelCfg()
   given = {k: v for k, v in asdict(model).items() if v != getattr(default, k)}
-  return replace(default, **(TOY_MODEL | given))
+  toy = {k: v for k, v in TOY_MODEL.items() if critic or not k.startswith("critic_")}
+  return replace(default, **(toy | given))
 
 
 @dataclass
@@ -215,8 +218,14 @@ class DistillCfg(RunCfg):
     return cfg
 
   def resolved_distill_cfg(self) -> DistillerCfg:
-    """--distill with the task's own student network defaults (the toys' small ones), as train's."""
-    student = replace(self.distill.student, model=_toy_model(self.task, self.distill.student.model))
+    """--distill with the task's own student network defaults, as train's: on the toys (16x16 images) the
+    small CNN and sizes in place of the default dextrah encoder (an encoder set to dextrah counts as left)."""
+    from disagg.tasks.toy import TOY_TASKS
+
+    student = self.distill.student
+    if self.task in TOY_TASKS and student.encoder == StudentCfg.encoder:
+      student = replace(student, encoder="cnn")
+    student = replace(student, model=_toy_model(self.task, student.model, StudentCfg().model, critic=False))
     return replace(self.distill, student=student)
 
 

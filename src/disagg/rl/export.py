@@ -54,6 +54,9 @@ class Exportable:
   action_clip: float
   """The clip training applied to actions sent to the envs (0: none)."""
   iteration: int | None = None
+  recorded: dict | None = None
+  """Steps of envs as the checkpoint's run rendered them ({"obs": {group: [T, K, ...]}, "starts": [T, K]}; a
+  student checkpoint's), which the check replays beside its random inputs."""
 
 
 def _policy(path: Path, state: dict) -> Exportable:
@@ -87,11 +90,13 @@ def _student(path: Path, state: dict) -> Exportable:
   from disagg.rl.student import load_student
 
   try:
-    student = load_student(path, "cpu")
+    student = load_student(path, "cpu", float32=True)  # bf16 autocast trains faster; the export is float32
   except (KeyError, TypeError, RuntimeError) as err:
     raise ValueError(f"--checkpoint {path}: its spec, config, groups and weights do not make a student "
                      f"({type(err).__name__}: {str(err).splitlines()[0]})") from err
-  return exportable(student, state, "student")
+  item = exportable(student, state, "student")
+  item.recorded = state.get("recorded")
+  return item
 
 
 LOADERS = {"policy": _policy, "student": _student}
@@ -199,17 +204,30 @@ def runner(file: Path, fmt: str, outputs: list[str]):
   return lambda feed: dict(zip(outputs, module(*feed.values())))
 
 
-def check(item: Exportable, file: Path, fmt: str, outputs: list[dict], steps: int, n: int = 3) -> dict[str, float]:
-  """Max |exported - deploy_step| per output over `steps` steps of n envs on random observations, carrying
-  the state, env 0 starting a new episode halfway (the caller zeroing its h/c)."""
+def check(item: Exportable, file: Path, fmt: str, outputs: list[dict], steps: int, n: int = 3) -> dict[str, dict]:
+  """Max |exported - deploy_step| per output, carrying the state: over `steps` steps of n envs on random
+  observations (env 0 starting a new episode halfway, the caller zeroing its h/c), and over the checkpoint's
+  recorded env rollout where it has one (its episode starts as recorded). -> {"random": ..., "recorded": ...}."""
   run = runner(file, fmt, [o["name"] for o in outputs])
   generator = torch.Generator().manual_seed(1)
-  state = zero_state(item.model, n)
-  starts = torch.ones(n, dtype=torch.bool)
+  random_steps = []
+  for t in range(steps):
+    starts = torch.zeros(n, dtype=torch.bool) if t else torch.ones(n, dtype=torch.bool)
+    starts[0] = starts[0] or t == steps // 2
+    random_steps.append((random_inputs(item, n, generator), starts))
+  runs = {"random": random_steps}
+  if item.recorded is not None:
+    rec = item.recorded
+    runs["recorded"] = [({g: x[t] for g, x in rec["obs"].items()}, rec["starts"][t] | (t == 0))
+                        for t in range(len(rec["starts"]))]
+  return {name: _replay(item, run, outputs, seq) for name, seq in runs.items()}
+
+
+def _replay(item: Exportable, run, outputs: list[dict], seq: list) -> dict[str, float]:
   worst = {o["name"]: 0.0 for o in outputs}
+  state = zero_state(item.model, len(seq[0][1]))
   with torch.no_grad():
-    for t in range(steps):
-      obs = random_inputs(item, n, generator)
+    for obs, starts in seq:
       feed = dict(obs)
       if state[0].numel():
         keep = (~starts).float().view(1, -1, 1)
@@ -219,8 +237,6 @@ def check(item: Exportable, file: Path, fmt: str, outputs: list[dict], steps: in
       want = {"action": action, **extras} | ({"h_out": state[0], "c_out": state[1]} if state[0].numel() else {})
       for k in worst:
         worst[k] = max(worst[k], float((got[k] - want[k]).abs().max()))
-      starts = torch.zeros(n, dtype=torch.bool)
-      starts[0] = t + 1 == steps // 2
   return worst
 
 
@@ -276,11 +292,14 @@ def export(checkpoint: Path, fmt: str, out: Path, opset: int = 18, check_steps: 
       info["opset"] = opset
     if check_steps:
       worst = check(item, file, fmt, outputs, check_steps)
-      bad = {k: v for k, v in worst.items() if not v <= CHECK_TOLERANCE}
+      bad = {f"{k} ({name})": v for name, diffs in worst.items() for k, v in diffs.items() if not v <= CHECK_TOLERANCE}
       if bad:
         raise ValueError(f"--check-steps {check_steps}: the exported {fmt} file differs from PyTorch by more than "
                          f"{CHECK_TOLERANCE:g} ({', '.join(f'{k} {v:.1e}' for k, v in bad.items())}); nothing written")
-      info["check"] = {"steps": check_steps, "envs": 3, "max_abs_diff": worst}
+      info["check"] = {"steps": check_steps, "envs": 3, "max_abs_diff": worst["random"]}
+      if "recorded" in worst:
+        rec = item.recorded["starts"]
+        info["check"]["recorded"] = {"steps": rec.shape[0], "envs": rec.shape[1], "max_abs_diff": worst["recorded"]}
     (Path(tmp) / "export.json").write_text(json.dumps(info, indent=2) + "\n")
     out.mkdir(parents=True, exist_ok=True)
     for name in (FILES[fmt], "export.json"):

@@ -1,20 +1,25 @@
-"""The distilled student: each view of a stereo pair through one shared encoder, fused with proprio, an
-LSTM, an MLP, a Gaussian head and an auxiliary head that predicts the object's position.
+"""The distilled student: the stereo pair through an image encoder, fused with proprio, an LSTM, an MLP,
+a Gaussian head and an auxiliary head that predicts the object's position.
 
-    left, right --(shared CNN or ResNet-18)--> e_l, e_r;  [e_l, e_r, norm(proprio)] -> LSTM -> h
-    h -> MLP -> mu (Gaussian with a learned state-independent log-std);  h -> aux MLP -> object position
+Default (`encoder="dextrah"`): DextrAH-RGB's published stereo student (NVlabs/DEXTRAH
+`rl_games_ppo_stereo_transformer.yaml` + `a2c_stereo_transformer.py`, what `run_distillation.py` builds with
+`simulate_stereo`):
 
-Sizes come from `ModelCfg`'s actor fields (default: the paper's depth model: conv [16, 32, 64, 128],
-32-d embedding per view, a 2 x 1024 LSTM, MLP [512, 512, 256]). `encoder="resnet18"` replaces the small CNN
-by a ResNet-18 per view (random init). It is written here, not taken from torchvision, whose compiled
-operators do not load with this torch; its normalization is GroupNorm, not BatchNorm, so that acting on N
-envs, replaying a mini-batch and deploying one env compute the same function.
+    pair --StereoEncoder (ResNet-18 + cross-attention transformer)--> e [64];  x = [norm(proprio), e]
+    x -> LSTM 512 -> LayerNorm -> h;  [h, x] -> MLP [512, 512, 256] (ELU) -> m -> mu (learned log-std)
+    [m, x] -> aux MLP [512, 256] (ELU) -> linear -> object position
+
+Ours (`encoder="cnn"` or `"resnet18"`, `rnn_layer_norm=False`, `skip_input=False`): each view through one
+shared encoder (the paper's small CNN, `model.conv_*`, `embedding_dim` per view; or a GroupNorm ResNet-18
+per view, random init, so that acting on N envs, replaying a mini-batch and deploying one env compute the
+same function), [e_l, e_r, norm(proprio)] -> LSTM -> h; h -> MLP -> mu; h -> aux MLP. Both ResNets are
+written here, not taken from torchvision, whose compiled operators do not load with this torch.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -24,6 +29,7 @@ from torch import nn
 from disagg.envs.spec import EnvSpec, ObsSpec
 from disagg.rl.models import MIN_STD, ImageEncoder, ModelCfg, RecurrentCore, State, mlp
 from disagg.rl.normalizers import RunningNorm
+from disagg.rl.stereo_encoder import StereoEncoder
 
 STUDENT_KIND = "student"
 """`kind` of a student checkpoint (a `disagg train` checkpoint has none)."""
@@ -33,10 +39,23 @@ STUDENT_KIND = "student"
 class StudentCfg:
   """The student network."""
 
-  encoder: Literal["cnn", "resnet18"] = "cnn"
-  """Per-view image encoder: the paper's small CNN (`model.conv_channels`) or a ResNet-18 (random init)."""
-  model: ModelCfg = field(default_factory=ModelCfg)
-  """Sizes (its actor fields: convs, embedding per view, LSTM, MLP, log-std, normalization)."""
+  encoder: Literal["dextrah", "cnn", "resnet18"] = "dextrah"
+  """Image encoder: DextrAH-RGB's stereo ResNet-18 + transformer (one 64-d embedding per pair), or per view
+  the paper's small CNN (`model.conv_*`) or a GroupNorm ResNet-18 (random init)."""
+  model: ModelCfg = field(default_factory=lambda: ModelCfg(actor_rnn_hidden=512, actor_rnn_layers=1))
+  """Sizes (its actor fields: convs, embedding per view, LSTM, MLP, log-std, normalization; DextrAH-RGB's
+  LSTM: 1 x 512); the critic fields are refused (a student has no critic)."""
+  pretrained: Path | None = None
+  """A local torchvision ResNet-18 state dict loaded into the dextrah encoder's backbone before training
+  (DextrAH-RGB starts from ImageNet weights; nothing is downloaded)."""
+  frozen_backbone_steps: int = 5000
+  """Env steps at the start of distillation during which the dextrah encoder's ResNet gets no gradient
+  (DextrAH-RGB's `finetune_backbone` is off for its first 5000 steps)."""
+  rnn_layer_norm: bool = True
+  """LayerNorm on the LSTM's output (DextrAH-RGB's `rnn.layer_norm`)."""
+  skip_input: bool = True
+  """The MLP also reads the LSTM's input, and the aux head the MLP's output and the LSTM's input
+  (DextrAH-RGB's `before_mlp` wiring); off: both read the LSTM's output alone."""
   actor_groups: tuple[str, ...] | None = None
   """Observation groups the student reads (default: proprio and the task's RGB group, e.g. stereo_rgb)."""
   aux_group: str = "object_pos"
@@ -46,6 +65,33 @@ class StudentCfg:
   image_size: str | None = None
   """WIDTHxHEIGHT the student is built for (default: whatever the cameras render); a size the cameras do
   not render is refused."""
+
+  def __post_init__(self) -> None:
+    if self.frozen_backbone_steps < 0:
+      raise ValueError(f"--distill.student.frozen-backbone-steps {self.frozen_backbone_steps}: must be >= 0")
+    if self.pretrained is not None and self.encoder != "dextrah":
+      raise ValueError(f"--distill.student.pretrained {self.pretrained}: loads the dextrah encoder's ResNet-18; "
+                       f"--distill.student.encoder {self.encoder} has none to load (ours is GroupNorm, random init)")
+    if self.pretrained is not None and not Path(self.pretrained).is_file():
+      raise ValueError(f"--distill.student.pretrained {self.pretrained}: no such file")
+    self.refuse_unused()
+
+  def refuse_unused(self, depth_groups: bool = False) -> None:
+    """Every `model` field the student does not read, set away from its default, is refused by name."""
+    default, unused = ModelCfg(), [f for f in ModelCfg.__dataclass_fields__ if f.startswith("critic_")]
+    unused += ["obs_norm_schedule"]  # distillation's own: the normalizers see each rollout once (see distill.py)
+    if self.encoder != "cnn":
+      unused += ["conv_channels", "conv_kernel", "conv_stride"]
+    if self.encoder == "dextrah":
+      unused += ["embedding_dim"]
+    if self.encoder != "cnn" and not depth_groups:
+      unused += ["depth_near_mm", "depth_far_mm"]
+    given = [f for f in unused if getattr(self.model, f) != getattr(default, f)]
+    if given:
+      name = given[0].replace("_", "-")
+      raise ValueError(f"--distill.student.model.{name} {getattr(self.model, given[0])}: the student with "
+                       f"--distill.student.encoder {self.encoder} does not use it (unused here: "
+                       f"{', '.join(f.replace('_', '-') for f in unused)})")
 
 
 class _BasicBlock(nn.Module):
@@ -116,21 +162,31 @@ class Student(nn.Module):
     self.shapes = {g: spec.group(g).shape for g in actor_groups}
     self.norms = nn.ModuleDict({g: RunningNorm(spec.group(g).shape, eps=m.obs_eps, clip=m.obs_clip)
                                 for g in self.vector_groups if m.normalize_obs})
-    encoder = ResNet18Encoder if cfg.encoder == "resnet18" else ImageEncoder
-    views = {g: view_spec(spec.group(g)) for g in self.image_groups}
-    self.views = {g: n for g, (_, n) in views.items()}
-    self.encoders = nn.ModuleDict({g: encoder(one, m) for g, (one, _) in views.items()})
-    in_dim = m.embedding_dim * sum(self.views.values()) + sum(math.prod(self.shapes[g]) for g in self.vector_groups)
+    cfg.refuse_unused(any(spec.group(g).dtype == "uint16" for g in self.image_groups))
+    if cfg.encoder == "dextrah":
+      self.views = {g: 1 for g in self.image_groups}  # the pair is one input
+      self.encoders = nn.ModuleDict({g: StereoEncoder(spec.group(g), m) for g in self.image_groups})
+    else:
+      encoder = ResNet18Encoder if cfg.encoder == "resnet18" else ImageEncoder
+      views = {g: view_spec(spec.group(g)) for g in self.image_groups}
+      self.views = {g: n for g, (_, n) in views.items()}
+      self.encoders = nn.ModuleDict({g: encoder(one, m) for g, (one, _) in views.items()})
+    self.embed = {g: getattr(self.encoders[g], "out_dim", m.embedding_dim) for g in self.image_groups}
+    in_dim = (sum(self.embed[g] * self.views[g] for g in self.image_groups)
+              + sum(math.prod(self.shapes[g]) for g in self.vector_groups))
     self.core = RecurrentCore(in_dim, m.actor_rnn_hidden, m.actor_rnn_layers)
-    self.actor_mlp = mlp([self.core.out_dim, *m.actor_mlp])
-    self.mu = nn.Linear(m.actor_mlp[-1] if m.actor_mlp else self.core.out_dim, spec.action_dim)
+    self.rnn_norm = nn.LayerNorm(self.core.out_dim) if cfg.rnn_layer_norm and self.core.lstm is not None else None
+    skip = in_dim if cfg.skip_input else 0
+    self.actor_mlp = mlp([self.core.out_dim + skip, *m.actor_mlp])
+    head_in = m.actor_mlp[-1] if m.actor_mlp else self.core.out_dim + skip
+    self.mu = nn.Linear(head_in, spec.action_dim)
     self.std_type = m.std_type
     if m.std_type == "log":
       self.log_std = nn.Parameter(torch.full((spec.action_dim,), m.init_log_std))
     else:
       self.std_param = nn.Parameter(torch.full((spec.action_dim,), math.exp(m.init_log_std)))
-    self.aux = nn.Sequential(mlp([self.core.out_dim, *cfg.aux_mlp]),
-                             nn.Linear(cfg.aux_mlp[-1] if cfg.aux_mlp else self.core.out_dim, aux_dim))
+    aux_in = head_in + skip if cfg.skip_input else self.core.out_dim
+    self.aux = nn.Sequential(mlp([aux_in, *cfg.aux_mlp]), nn.Linear(cfg.aux_mlp[-1] if cfg.aux_mlp else aux_in, aux_dim))
 
   def action_log_std(self) -> torch.Tensor:
     """[A] the Gaussian's log std."""
@@ -150,42 +206,65 @@ class Student(nn.Module):
     observations may have any leading dims (N = their product)."""
     out = []
     for g in self.image_groups:
-      frames = obs[g].reshape(-1, *self.encoders[g].shape)  # [N * V, C, H, W] env dtype
-      out.append(self.encoders[g](frames).reshape(-1, self.views[g] * self.cfg.model.embedding_dim))
+      frames = obs[g].reshape(-1, *self.encoders[g].shape)  # [N * V, C, H, W] (a pair: [N, 2, C, H, W]) env dtype
+      out.append(self.encoders[g](frames).reshape(-1, self.views[g] * self.embed[g]))
     for g in self.vector_groups:
       x = obs[g].reshape(-1, *self.shapes[g])
       out.append((self.norms[g](x) if g in self.norms else x).flatten(1))
     return torch.cat(out, dim=-1)
 
-  def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """LSTM features [..., H] -> action mean [..., A], auxiliary prediction [..., D]."""
-    return self.mu(self.actor_mlp(h)), self.aux(h)
+  def heads(self, h: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """LSTM outputs [..., H] and its inputs [..., in] -> action mean [..., A], auxiliary prediction [..., D]."""
+    if self.rnn_norm is not None:
+      h = self.rnn_norm(h)
+    if not self.cfg.skip_input:
+      return self.mu(self.actor_mlp(h)), self.aux(h)
+    m = self.actor_mlp(torch.cat([h, x], dim=-1))
+    return self.mu(m), self.aux(torch.cat([m, x], dim=-1))
 
   def sequence(self, x: torch.Tensor, state: State, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Features [L, B, in] from the first-step states -> means [L, B, A], auxiliary predictions [L, B, D]."""
-    return self.heads(self.core.sequence(x, state, starts))
+    return self.heads(self.core.sequence(x, state, starts), x)
+
+  def set_backbone_training(self, on: bool) -> None:
+    """Whether the dextrah encoder's ResNet gets gradients (no effect on the other encoders)."""
+    for encoder in self.encoders.values():
+      if isinstance(encoder, StereoEncoder):
+        encoder.train_backbone = on
+
+  def load_pretrained(self, path: Path) -> None:
+    for encoder in self.encoders.values():
+      encoder.load_backbone(Path(path))
 
   def deploy_step(self, obs: dict[str, torch.Tensor], state: State,
                   starts: torch.Tensor) -> tuple[torch.Tensor, State, dict[str, torch.Tensor]]:
     """One step: `actor_groups` of obs [N, ...], LSTM state, starts [N] bool -> action mean [N, A], the new
     state, {aux group: [N, D]} (the object position)."""
-    h, new_state = self.core(self.features(obs), state, starts)
-    mean, aux = self.heads(h)
+    x = self.features(obs)
+    h, new_state = self.core(x, state, starts)
+    mean, aux = self.heads(h, x)
     return mean, new_state, {self.cfg.aux_group: aux}
 
 
 def student_cfg_from_dict(d: dict) -> StudentCfg:
-  return StudentCfg(**{**d, "model": ModelCfg.from_dict(d["model"])})
+  """A config as `asdict` wrote it; one from before the dextrah student has its wiring (no LSTM LayerNorm, no
+  skip inputs), and its pretrained file is not needed (the weights are in the checkpoint)."""
+  d = {"rnn_layer_norm": False, "skip_input": False, **d, "pretrained": None}
+  return StudentCfg(**{**d, "model": ModelCfg.from_dict(d["model"]), "aux_mlp": tuple(d["aux_mlp"]),
+                       "actor_groups": tuple(d["actor_groups"]) if d.get("actor_groups") else d.get("actor_groups")})
 
 
-def load_student(path: Path, device) -> Student:
-  """A student checkpoint's network (with its normalizers), rebuilt from the checkpoint alone, in eval mode."""
+def load_student(path: Path, device, float32: bool = False) -> Student:
+  """A student checkpoint's network (with its normalizers), rebuilt from the checkpoint alone, in eval mode;
+  `float32` drops its bf16 autocast (the weights are float32 either way)."""
   state = torch.load(path, map_location=device, weights_only=False)
   if not isinstance(state, dict) or state.get("kind") != STUDENT_KIND:
     raise ValueError(f"--checkpoint {path}: not a student checkpoint (kind {state.get('kind') if isinstance(state, dict) else None!r}, "
                      f"expected {STUDENT_KIND!r})")
   spec = EnvSpec.from_dict(state["spec"])
   cfg = student_cfg_from_dict(state["config"]["student"])
+  if float32:
+    cfg = replace(cfg, model=replace(cfg.model, bf16_encoder=False))
   student = Student(spec, cfg, tuple(state["groups"]["actor"]), spec.group(cfg.aux_group).shape[0]).to(device)
   student.load_state_dict(state["student"])
   return student.eval()
