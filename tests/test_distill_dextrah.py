@@ -105,8 +105,8 @@ def test_dextrah_loss_is_its_precision_weighted_norms():
   m, s = action_terms(DistillerCfg(), mean, log_std, teacher_mean, teacher_log_std)
   sigma_t = teacher_log_std.exp()
   # DEXTRAH: weighted_l2(mu_s, mu_t, 1 / sigma_t^2) and l2(sigma_s, sigma_t), per env, then the mean over envs
-  want_m = torch.stack([math.sqrt(sum(float((mean[i, a] - teacher_mean[i, a]) ** 2 / sigma_t[i, a] ** 2)
-                                      for a in range(4))) for i in range(6)]).mean()
+  want_m = sum(math.sqrt(sum(float((mean[i, a] - teacher_mean[i, a]) ** 2 / sigma_t[i, a] ** 2) for a in range(4)))
+               for i in range(6)) / 6
   want_s = (log_std.exp() - sigma_t).norm(dim=-1).mean()
   assert m.item() == pytest.approx(float(want_m), rel=1e-5) and s.item() == pytest.approx(float(want_s), rel=1e-5)
   m, s = action_terms(DistillerCfg(loss="squared"), mean, log_std, teacher_mean, teacher_log_std)
@@ -190,3 +190,26 @@ def test_obs_norm_warm_start_is_honoured(teacher):
                        num_minibatches=1)
     distiller = Distiller(PixelReachDistillEnvs(4), cfg, teacher, "cpu", TOY)
     assert distiller.student.norms["proprio"].count.item() == (4.0 if warm else 0.0)
+
+
+def test_a_bf16_student_exports_in_float32_checked_on_its_recorded_rollout(tmp_path, teacher):
+  from disagg.rl.export import export, runner
+  from disagg.rl.student import load_student
+
+  model = ModelCfg(**TOY_STUDENT, bf16_encoder=True)
+  cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=model, aux_mlp=(16,)), horizon=8, seq_len=8,
+                     num_minibatches=1)
+  distiller = Distiller(PixelReachDistillEnvs(4, seed=1), cfg, teacher, "cpu", TOY)
+  distiller.iterate()
+  distiller.save(tmp_path / "student.pt")
+  info = export(tmp_path / "student.pt", "torchscript", tmp_path / "out")
+  recorded = info["check"]["recorded"]
+  assert recorded["steps"] == 8 and recorded["envs"] == 2 and max(recorded["max_abs_diff"].values()) < 1e-4
+  run = runner(tmp_path / "out" / "actor.pt", "torchscript", [o["name"] for o in info["outputs"]])
+  obs = {g: x[0] for g, x in distiller.recorded["obs"].items()}
+  state = load_student(tmp_path / "student.pt", "cpu").initial_state(2, "cpu")
+  got = run({**obs, "h": state[0], "c": state[1]})["action"]
+  starts = torch.ones(2, dtype=torch.bool)
+  f32 = load_student(tmp_path / "student.pt", "cpu", float32=True).deploy_step(obs, state, starts)[0]
+  bf16 = load_student(tmp_path / "student.pt", "cpu").deploy_step(obs, state, starts)[0]
+  assert (got - f32).abs().max() < 1e-4 < (got - bf16).abs().max()  # float32, not the bf16 model

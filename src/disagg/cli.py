@@ -96,6 +96,10 @@ def export(cfg: ExportCfg, argv: list[str]) -> int:
   if "check" in info:
     diffs = ", ".join(f"{k} {v:.1e}" for k, v in info["check"]["max_abs_diff"].items())
     print(f"  max |exported - PyTorch| over {info['check']['steps']} steps of {info['check']['envs']} envs: {diffs}")
+    if "recorded" in info["check"]:
+      rec = info["check"]["recorded"]
+      diffs = ", ".join(f"{k} {v:.1e}" for k, v in rec["max_abs_diff"].items())
+      print(f"  and over the checkpoint's recorded rollout ({rec['steps']} steps of {rec['envs']} envs): {diffs}")
   return 0
 
 
