@@ -76,16 +76,21 @@ class StudentCfg:
       raise ValueError(f"--distill.student.pretrained {self.pretrained}: no such file")
     self.refuse_unused()
 
-  def refuse_unused(self, depth_groups: bool = False) -> None:
-    """Every `model` field the student does not read, set away from its default, is refused by name."""
-    default, unused = ModelCfg(), [f for f in ModelCfg.__dataclass_fields__ if f.startswith("critic_")]
-    unused += ["obs_norm_schedule"]  # distillation's own: the normalizers see each rollout once (see distill.py)
+  def unused_fields(self, depth_groups: bool = False) -> list[str]:
+    """The `model` fields this student does not read (`depth_groups`: whether it reads a depth group)."""
+    unused = [f for f in ModelCfg.__dataclass_fields__ if f.startswith("critic_")]
+    unused += ["obs_norm_schedule"]  # distillation's own: see distill.py
     if self.encoder != "cnn":
       unused += ["conv_channels", "conv_kernel", "conv_stride"]
     if self.encoder == "dextrah":
       unused += ["embedding_dim"]
     if self.encoder != "cnn" and not depth_groups:
       unused += ["depth_near_mm", "depth_far_mm"]
+    return unused
+
+  def refuse_unused(self, depth_groups: bool = False) -> None:
+    """Every `model` field the student does not read, set away from its default, is refused by name."""
+    default, unused = ModelCfg(), self.unused_fields(depth_groups)
     given = [f for f in unused if getattr(self.model, f) != getattr(default, f)]
     if given:
       name = given[0].replace("_", "-")
@@ -250,7 +255,11 @@ def student_cfg_from_dict(d: dict) -> StudentCfg:
   """A config as `asdict` wrote it; one from before the dextrah student has its wiring (no LSTM LayerNorm, no
   skip inputs), and its pretrained file is not needed (the weights are in the checkpoint)."""
   d = {"rnn_layer_norm": False, "skip_input": False, **d, "pretrained": None}
-  return StudentCfg(**{**d, "model": ModelCfg.from_dict(d["model"]), "aux_mlp": tuple(d["aux_mlp"]),
+  model = ModelCfg.from_dict(d["model"])
+  # Older checkpoints kept fields the student never read (a toy's critic sizes): back to their defaults.
+  unused = StudentCfg(encoder=d.get("encoder", "cnn")).unused_fields(depth_groups=True)
+  model = replace(model, **{f: getattr(ModelCfg(), f) for f in unused})
+  return StudentCfg(**{**d, "model": model, "aux_mlp": tuple(d["aux_mlp"]),
                        "actor_groups": tuple(d["actor_groups"]) if d.get("actor_groups") else d.get("actor_groups")})
 
 
