@@ -43,7 +43,8 @@ def teacher(tmp_path_factory):
 
 def test_the_default_student_is_dextrah_rgbs_and_its_pair_embedding_reads_both_views():
   cfg = StudentCfg(model=SMALL, aux_mlp=(16,))
-  assert cfg.encoder == "dextrah" and StudentCfg().model.actor_rnn_hidden == 512 and StudentCfg().model.actor_rnn_layers == 1
+  default = StudentCfg().model
+  assert cfg.encoder == "dextrah" and (default.actor_rnn_hidden, default.actor_rnn_layers) == (512, 1)
   student = Student(pair_spec(3), cfg, ("proprio", "stereo_rgb"), 3).eval()
   encoder = student.encoders["stereo_rgb"]
   assert isinstance(encoder, StereoEncoder) and student.rnn_norm is not None
@@ -131,7 +132,8 @@ def test_step_schedule_takes_an_adam_step_every_env_step_without_a_buffer(teache
 
 def test_augmentation_is_seeded_per_env_and_drawn_at_episode_starts():
   spec = pair_spec(4)
-  frames = {"stereo_rgb": torch.randint(30, 220, (4, 2, 3, 32, 48), generator=torch.Generator().manual_seed(1)).to(torch.uint8),
+  rgb = torch.randint(30, 220, (4, 2, 3, 32, 48), generator=torch.Generator().manual_seed(1)).to(torch.uint8)
+  frames = {"stereo_rgb": rgb,
             "depth": torch.full((4, 1, 32, 48), 800, dtype=torch.uint16)}
   groups = ("proprio", "stereo_rgb", "depth")
   cfg = AugmentCfg(blur_prob=0.0, stick_prob=0.01)

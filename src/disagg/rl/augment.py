@@ -124,8 +124,9 @@ class Augmenter:
 
   def __init__(self, cfg: AugmentCfg, spec, groups: tuple[str, ...], device, seed: int) -> None:
     self.cfg, self.device = cfg, torch.device(device)
-    self.rgb = tuple(g for g in groups if spec.group(g).is_image and spec.group(g).dtype == "uint8") if cfg.rgb else ()
-    self.depth = tuple(g for g in groups if spec.group(g).is_image and spec.group(g).dtype == "uint16") if cfg.depth else ()
+    images = [g for g in groups if spec.group(g).is_image]
+    self.rgb = tuple(g for g in images if spec.group(g).dtype == "uint8") if cfg.rgb else ()
+    self.depth = tuple(g for g in images if spec.group(g).dtype == "uint16") if cfg.depth else ()
     self.generator = torch.Generator(device=self.device).manual_seed(seed)
     n = spec.num_envs
     self.color = torch.ones(n, 4, device=self.device)  # saturation, contrast, brightness factors; hue shift

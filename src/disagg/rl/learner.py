@@ -122,7 +122,8 @@ def perf_stats(runner, horizon: int, start: float, collect: float) -> dict[str, 
   elapsed = time.perf_counter() - start
   return {"perf/env_steps": float(runner.iteration * horizon * runner.total_envs),
           "perf/env_steps_per_s": horizon * runner.envs.spec.num_envs / elapsed, "perf/collect_s": collect,
-          "perf/update_s": elapsed - collect, "perf/storage_bytes": float(runner.storage.nbytes() if runner.storage is not None else 0),
+          "perf/update_s": elapsed - collect,
+          "perf/storage_bytes": float(runner.storage.nbytes() if runner.storage is not None else 0),  # none: step schedule
           "perf/learner_memory_bytes": float(memory_bytes(runner.device, runner.storage))}
 
 

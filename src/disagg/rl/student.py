@@ -191,7 +191,8 @@ class Student(nn.Module):
     else:
       self.std_param = nn.Parameter(torch.full((spec.action_dim,), math.exp(m.init_log_std)))
     aux_in = head_in + skip if cfg.skip_input else self.core.out_dim
-    self.aux = nn.Sequential(mlp([aux_in, *cfg.aux_mlp]), nn.Linear(cfg.aux_mlp[-1] if cfg.aux_mlp else aux_in, aux_dim))
+    self.aux = nn.Sequential(mlp([aux_in, *cfg.aux_mlp]),
+                             nn.Linear(cfg.aux_mlp[-1] if cfg.aux_mlp else aux_in, aux_dim))
 
   def action_log_std(self) -> torch.Tensor:
     """[A] the Gaussian's log std."""
