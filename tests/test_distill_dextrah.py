@@ -174,9 +174,9 @@ def test_the_student_sees_augmented_frames_in_training_only(teacher):
 def test_every_unused_student_field_is_refused_by_name():
   with pytest.raises(ValueError, match="--distill.student.model.critic-rnn-hidden 64: the student"):
     StudentCfg(model=ModelCfg(critic_rnn_hidden=64))
-  with pytest.raises(ValueError, match=r"--distill.student.model.conv-channels \(8, 16\): .* encoder resnet18"):
+  with pytest.raises(ValueError, match=r"--distill.student.model.conv-channels \(8, 16\): .*encoder resnet18"):
     StudentCfg(encoder="resnet18", model=ModelCfg(conv_channels=(8, 16)))
-  with pytest.raises(ValueError, match="--distill.student.model.embedding-dim 16: .* encoder dextrah"):
+  with pytest.raises(ValueError, match="--distill.student.model.embedding-dim 16: .*encoder dextrah"):
     StudentCfg(model=ModelCfg(embedding_dim=16))
   with pytest.raises(ValueError, match="--distill.student.model.obs-norm-schedule rollout"):
     StudentCfg(model=ModelCfg(obs_norm_schedule="rollout"))

@@ -110,10 +110,11 @@ def _set_rng_state(state: dict, generator: torch.Generator) -> None:
 
 
 def memory_bytes(device: torch.device, storage) -> int:
-  """Peak device memory on a GPU; on CPU the storage (process memory also holds the simulator)."""
+  """Peak device memory on a GPU; on CPU the storage (process memory also holds the simulator; a
+  distiller's step schedule has none)."""
   if device.type == "cuda":
     return torch.cuda.max_memory_allocated(device)
-  return storage.nbytes()
+  return storage.nbytes() if storage is not None else 0
 
 
 def perf_stats(runner, horizon: int, start: float, collect: float) -> dict[str, float]:
@@ -123,7 +124,7 @@ def perf_stats(runner, horizon: int, start: float, collect: float) -> dict[str, 
   return {"perf/env_steps": float(runner.iteration * horizon * runner.total_envs),
           "perf/env_steps_per_s": horizon * runner.envs.spec.num_envs / elapsed, "perf/collect_s": collect,
           "perf/update_s": elapsed - collect,
-          "perf/storage_bytes": float(runner.storage.nbytes() if runner.storage is not None else 0),  # none: step schedule
+          "perf/storage_bytes": float(runner.storage.nbytes() if runner.storage is not None else 0),
           "perf/learner_memory_bytes": float(memory_bytes(runner.device, runner.storage))}
 
 
