@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 from collections import deque
 from pathlib import Path
 
@@ -59,7 +60,8 @@ def run_distill(cfg: DistillCfg, envs=None, device: str | None = None, collectiv
     envs = make_env_group(cfg.task, cfg.num_envs, device, cfg.seed, task_cfg=task_cfg)
   try:
     distiller = Distiller(envs, cfg.resolved_distill_cfg(), teacher, device, cfg.task, seed=cfg.seed,
-                          collective=collective, env_offset=env_offset, total_envs=total_envs)
+                          collective=collective, env_offset=env_offset, total_envs=total_envs,
+                          task_cfg=asdict(task_cfg) if task_cfg is not None else None)
     if cfg.resume is not None:
       distiller.load(cfg.resume)
       print(f"[disagg] resumed {cfg.resume} at iteration {distiller.iteration}")
