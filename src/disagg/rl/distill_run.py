@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
 from collections import deque
+from dataclasses import asdict
 from pathlib import Path
 
 from disagg.config import DistillCfg, check_device_flag, resolve_device
