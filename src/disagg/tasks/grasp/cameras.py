@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -89,6 +90,9 @@ class CameraCfg:
   """Per-reset camera roll/pitch/yaw jitter, +/- [deg]."""
   noise: DepthNoiseCfg = field(default_factory=DepthNoiseCfg)
   """Depth corruptions (off by default)."""
+  textures: Path | None = None
+  """Folder of PNG textures the RGB task draws its table top from at each reset (how often:
+  `--env.randomization.*.table-texture`); None: the set shipped in disagg/tasks/grasp/assets/textures."""
 
   def __post_init__(self) -> None:
     parse_resolution(self.resolution)
@@ -161,14 +165,15 @@ def add_cameras(spec: mujoco.MjSpec, cfg: CameraCfg, kind: str) -> None:
     spec.worldbody.add_camera(name=name, pos=pos, quat=quat, fovy=cfg.fovy_deg, resolution=[width, height])
 
 
-def camera_sensor_cfgs(cfg: CameraCfg, kind: str, entity: str) -> tuple[CameraSensorCfg, ...]:
-  """Sensors rendering the cameras `add_cameras` put into entity `entity`."""
+def camera_sensor_cfgs(cfg: CameraCfg, kind: str, entity: str, textures: bool = False) -> tuple[CameraSensorCfg, ...]:
+  """Sensors rendering the cameras `add_cameras` put into entity `entity` (`textures`: with the
+  materials' textures; MuJoCo Warp's render context has one setting for all of a model's cameras)."""
   width, height = cfg.size
   data_type = "depth" if kind == "depth" else "rgb"
   return tuple(
     CameraSensorCfg(name=name, camera_name=f"{entity}/{name}", width=width, height=height,
                     data_types=(data_type,), enabled_geom_groups=RENDER_GROUPS, use_shadows=False,
-                    use_textures=False)
+                    use_textures=textures)
     for name in camera_poses(cfg, kind)
   )
 

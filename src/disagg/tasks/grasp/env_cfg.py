@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import mujoco
+import numpy as np
 from mjlab.entity import EntityCfg
 from mjlab.envs import ManagerBasedRlEnvCfg
 from mjlab.managers import ObservationGroupCfg, ObservationTermCfg
@@ -24,6 +25,7 @@ from mjlab.sensor import ContactMatch, ContactSensorCfg
 from mjlab.sim import MujocoCfg, SimulationCfg
 
 from disagg.tasks.grasp import mdp
+from disagg.tasks.grasp.appearance import add_key_light, add_table, appearance_events, load_textures
 from disagg.tasks.grasp.actions import JointActionCfg, PalmActionCfg, joint_action_term, palm_action_term
 from disagg.tasks.grasp.cameras import (
   DEPTH_CAMERA, STEREO_CAMERAS, CameraCfg, add_cameras, camera_sensor_cfgs)
@@ -166,23 +168,25 @@ class GraspTaskCfg:
     return group == own or group in self.extra_obs
 
   @property
+  def rgb_images(self) -> bool:
+    """Whether a policy sees RGB images: then the env randomizes their colours, texture and light."""
+    return self.kind == "stereo_rgb"
+
+  @property
   def camera_kinds(self) -> tuple[str, ...]:
     """The camera sets the env renders: its kind's, and the depth camera when another kind adds depth."""
     kinds = () if self.kind == "state" else (self.kind,)
     return kinds + (("depth",) if self.kind != "depth" and "depth" in self.extra_obs else ())
 
 
-def scene_spec(task: GraspTaskCfg) -> mujoco.MjSpec:
-  """Floor, table and the task's cameras."""
+def scene_spec(task: GraspTaskCfg, textures: list[np.ndarray] | None = None) -> mujoco.MjSpec:
+  """Floor, table (with `textures`, a texturable top), the key light and the task's cameras."""
   t = task.table
   spec = mujoco.MjSpec()
-  spec.worldbody.add_light(name="key", pos=(0.5, 0.0, 2.0), dir=(0.0, 0.0, -1.0),
-                          type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+  add_key_light(spec)
   spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=(3.0, 3.0, 0.05),
                           rgba=(0.35, 0.35, 0.4, 1.0))
-  half = (t.size[0] / 2, t.size[1] / 2, t.top / 2)
-  spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
-                          pos=(t.center[0], t.center[1], t.top / 2), rgba=(0.55, 0.45, 0.35, 1.0))
+  add_table(spec, t.center, t.size, t.top, textures)
   for kind in task.camera_kinds:
     add_cameras(spec, task.camera, kind)
   if task.viewer_camera:
@@ -283,7 +287,10 @@ def _events(task: GraspTaskCfg, ranges: RandRanges, randomize: bool) -> dict[str
                        for name in ((DEPTH_CAMERA,) if kind == "depth" else STEREO_CAMERAS))
   jitter = (task.camera.pos_jitter, math.radians(task.camera.rot_jitter_deg)) if randomize else (0.0, 0.0)
   table = {"center": t.center, "size": t.size, "top": t.top}
-  return randomization_events(ranges, task.randomization, spawn, jitter, camera_names, SCENE_ENTITY, table)
+  events = randomization_events(ranges, task.randomization, spawn, jitter, camera_names, SCENE_ENTITY, table)
+  if task.rgb_images and randomize:
+    events.update(appearance_events(ranges, SCENE_ENTITY, textured=True))
+  return events
 
 
 def apply_adr(env, task: GraspTaskCfg, alpha: float) -> RandRanges:
@@ -316,6 +323,7 @@ def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False, env_offs
     raise ValueError(f"--num-envs {num_envs}: must be >= 1")
   if env_offset < 0:
     raise ValueError(f"env offset {env_offset}: must be >= 0")
+  textures = load_textures(task.camera.textures) if task.rgb_images else None
   objects = load_objects(task.objects)
   sizes = tuple(obj.size for obj in objects)
   randomize = task.randomization.enabled and not play
@@ -328,9 +336,9 @@ def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False, env_offs
     fields=("found", "force"), reduce="netforce")
   sensors = (fingertips,)
   for kind in task.camera_kinds:
-    sensors += camera_sensor_cfgs(task.camera, kind, SCENE_ENTITY)
+    sensors += camera_sensor_cfgs(task.camera, kind, SCENE_ENTITY, textures=task.rgb_images)
   if task.viewer_camera:
-    sensors += camera_sensor_cfgs(task.camera, "viewer", SCENE_ENTITY)
+    sensors += camera_sensor_cfgs(task.camera, "viewer", SCENE_ENTITY, textures=task.rgb_images)
   action = (joint_action_term(task.joint_action) if task.action == "joint"
             else palm_action_term(task.palm_action, t.top))
   return ManagerBasedRlEnvCfg(
@@ -338,7 +346,7 @@ def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False, env_offs
       num_envs=num_envs,
       env_spacing=0.0,
       entities={
-        SCENE_ENTITY: EntityCfg(spec_fn=lambda: scene_spec(task)),
+        SCENE_ENTITY: EntityCfg(spec_fn=lambda: scene_spec(task, textures)),
         "robot": kuka_allegro_cfg(task.robot),
         "object": objects_entity_cfg(objects, task.objects.density, env_offset),
       },

@@ -7,7 +7,7 @@ domain randomization curriculum may take it to (`ranges_at(alpha)` interpolates,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 from mjlab.envs import mdp as mjlab_mdp
 from mjlab.envs.mdp import dr
@@ -70,6 +70,22 @@ class RandRanges:
   wrench_accel: float = 0.0
   """Largest acceleration of the random disturbance on the object near the hand [m/s^2]: the force is
   the object's mass times an acceleration drawn from [0, wrench_accel] in a random direction."""
+  object_color: float = 0.0
+  """RGB cameras only: each reset blends the object's colour toward a random one by this much, 0..1
+  (1: any colour, DextrAH's random object tint)."""
+  table_color: float = 0.0
+  """RGB cameras only: the same for the table's colour, which also tints its texture (DextrAH: a random
+  brown tint)."""
+  table_texture: float = 0.0
+  """RGB cameras only: probability that a reset gives the table top a texture drawn from
+  `--env.camera.textures`; else it is plain (DextrAH: always one of its table textures)."""
+  robot_color: float = 0.0
+  """RGB cameras only: the same blend for the robot's materials (DextrAH varies only the arm's shading)."""
+  light_pos: float = 0.0
+  """RGB cameras only: per-axis offset half-width of the key light's position [m] (DextrAH turns its dome
+  light to a random orientation)."""
+  light_intensity: Range = (1.0, 1.0)
+  """RGB cameras only: scale of the key light's intensity (DextrAH: its dome light's 1000 times U(1, 4))."""
 
   def __post_init__(self) -> None:
     for f in fields(self):
@@ -85,12 +101,19 @@ class RandRanges:
           raise ValueError(f"{flag} {value}: must be >= 0")
       elif value < 0:
         raise ValueError(f"{flag} {value}: must be >= 0")
+      elif f.name in _UNIT and value > 1:
+        raise ValueError(f"{flag} {value}: must lie in [0, 1]")
 
 
 _POSITIVE = ("friction_scale", "object_mass_scale", "joint_stiffness_scale", "joint_damping_scale")
 """Range fields that scale a physical quantity."""
-_NON_NEGATIVE = ("joint_friction", "arm_joint_friction")
+_NON_NEGATIVE = ("joint_friction", "arm_joint_friction", "light_intensity")
 """Range fields that set a physical quantity that cannot be negative."""
+_UNIT = ("object_color", "table_color", "table_texture", "robot_color")
+"""Fields that are a blend or a probability."""
+IMAGE_FIELDS = _UNIT + ("light_pos", "light_intensity")
+"""The fields only RGB images show: DextrAH applies them at full width in its student's env whatever the
+ADR level, so the default `initial` has them at `terminal`'s values."""
 
 
 def _terminal() -> RandRanges:
@@ -101,15 +124,23 @@ def _terminal() -> RandRanges:
                     spawn_x=(-0.2, 0.2), spawn_y=(-0.3, 0.3), spawn_rotation=math.pi, joint_pos_reset=0.35,
                     joint_vel_reset=1.0, joint_pos_noise=0.08, joint_pos_bias=0.08, joint_vel_noise=0.18,
                     joint_vel_bias=0.08, object_pos_noise=0.03, object_pos_bias=0.02, object_rot_noise=0.1,
-                    object_rot_bias=0.08, wrench_accel=10.0)
+                    object_rot_bias=0.08, wrench_accel=10.0, object_color=1.0, table_color=0.5,
+                    table_texture=1.0, robot_color=0.3, light_pos=0.5, light_intensity=(0.5, 1.5))
+
+
+def _initial() -> RandRanges:
+  """None (DextrAH's level 0), but for the image fields: at their terminal values, as DextrAH's."""
+  terminal = _terminal()
+  return replace(nominal(), **{name: getattr(terminal, name) for name in IMAGE_FIELDS})
 
 
 @dataclass
 class RandomizationCfg:
   """Initial and terminal randomization, plus the knobs that do not widen."""
 
-  initial: RandRanges = field(default_factory=lambda: nominal())
-  """Ranges at the start of training (ADR progress 0): none, as DextrAH's level 0."""
+  initial: RandRanges = field(default_factory=lambda: _initial())
+  """Ranges at the start of training (ADR progress 0): none, as DextrAH's level 0, but the image fields
+  (DextrAH's are not on its ADR scale; set them here to 0 to put them on ours)."""
   terminal: RandRanges = field(default_factory=_terminal)
   """Ranges at full ADR progress (1)."""
   wrench_radius: float = 0.3
@@ -150,7 +181,8 @@ class RandomizationCfg:
 
 
 def nominal() -> RandRanges:
-  """No randomization: unit scales, zero noise and wrench, spawn at the centre, robot at home."""
+  """No randomization: unit scales, zero noise and wrench, spawn at the centre, robot at home, the scene's
+  own colours and light."""
   return RandRanges(friction_scale=(1.0, 1.0), object_mass_scale=(1.0, 1.0), joint_stiffness_scale=(1.0, 1.0),
                     joint_damping_scale=(1.0, 1.0), joint_friction=(0.0, 0.0), arm_joint_friction=(0.0, 0.0),
                     spawn_x=(0.0, 0.0), spawn_y=(0.0, 0.0), spawn_rotation=0.0, joint_pos_reset=0.0,
