@@ -107,8 +107,8 @@ _INDEX = {"geom_rgba": ("geom_ids", "geom_ids"), "mat_rgba": ("mat_ids", "materi
 def recolor(env, env_ids: torch.Tensor | None, strength: float, fields: tuple[str, ...],
             asset_cfg: SceneEntityCfg, shared: bool = False) -> None:
   """Blend the selected geoms' / materials' RGB toward a uniformly random colour: (1 - s) default + s c.
-  s = 0 keeps the model's colours, 1 is any colour. `shared`: one colour per world for every element (in
-  every field); else one per element. Strength 0 writes the model's colours back."""
+  s = 0 writes the model's colours back, 1 gives any colour. `shared`: one colour per world for every
+  element (in every field); else one per element."""
   env_ids = _env_ids(env, env_ids)
   asset = env.scene[asset_cfg.name]
   colour = None
