@@ -177,6 +177,8 @@ class PalmSynergyAction(DifferentialIKAction):
     self._finger_lo, self._finger_hi = limits[..., 0], limits[..., 1]
     self._finger_targets = torch.zeros(self.num_envs, len(finger_ids), device=dev)  # [N, 16] float32
     self._min_z = cfg.table_top + palm.table_clearance
+    self._override = torch.zeros(self.num_envs, dtype=torch.bool, device=dev)  # [N] position given directly
+    self._override_pos = torch.zeros(self.num_envs, 3, device=dev)  # [N, 3] float32 env frame
 
   def _box(self, a: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     return lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo)
@@ -211,9 +213,17 @@ class PalmSynergyAction(DifferentialIKAction):
     """[N, 16] lower and upper (soft) finger joint limits the targets are clamped to."""
     return self._finger_lo, self._finger_hi
 
+  def override_position(self, worlds: torch.Tensor, pos: torch.Tensor) -> None:
+    """From the next action on, command palm position `pos` [N, 3] (env frame) in the worlds `worlds` [N]
+    bool marks instead of the action's, even outside the action's box: a deployment state machine's own
+    motions (DextrAH's `box_pose_target` lies outside its policy's box). The rest of the action still applies."""
+    self._override[:] = worlds
+    self._override_pos[:] = pos
+
   def process_actions(self, actions: torch.Tensor) -> None:
     self._raw_actions[:] = actions
     pos = self._box(actions[:, 0:3], self._pos_lo, self._pos_hi)
+    pos = torch.where(self._override.unsqueeze(-1), self._override_pos, pos)
     pos[:, 2].clamp_(min=self._min_z)
     self._goal_pos[:] = pos + self._env.scene.env_origins
     euler = self._box(actions[:, 3:6], self._euler_lo, self._euler_hi)

@@ -20,6 +20,7 @@ import torch
 
 from disagg.tasks.grasp import mdp
 from disagg.tasks.grasp.actions import SYNERGY_NAMES, PalmSynergyAction
+from disagg.tasks.grasp.binpack import slot_name
 
 THUMB_SYNERGIES = ("thumb_opposition", "thumb_rotation")
 """The synergies that move the thumb alone (`actions.SYNERGIES`)."""
@@ -99,7 +100,7 @@ class GraspOracle:
     self._closed = torch.tensor(self.cfg.closed_hand, device=dev).expand(n, -1)
     thumb = torch.tensor([name in THUMB_SYNERGIES for name in SYNERGY_NAMES], device=dev)
     self._thumb_closed = torch.where(thumb, self._closed, self._open)  # [N, 5] thumb closed, fingers open
-    self._vertices, self._geoms, self._valid = self._object_vertices()
+    self._vertices, self._geoms, self._valid = self._object_vertices("object")
     c = self.cfg
     self._t_descend, self._t_close = c.approach_s, c.approach_s + c.descend_s
     self._t_lift = self._t_close + c.close_s
@@ -114,12 +115,13 @@ class GraspOracle:
     self._grasp_bottom = torch.zeros(n, device=dev)  # [N] float32 object bottom at the grasp
     self._attempt_start = torch.zeros(n, device=dev)  # [N] float32 episode time the current attempt began
 
-  def _object_vertices(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Each world's object mesh vertices in their geoms' frames [N, V, 3], the geom of each [N, V],
-    and which entries are real [N, V] (worlds hold meshes of different sizes)."""
+  def _object_vertices(self, entity: str, width: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each world's mesh vertices of object entity `entity` in their geoms' frames [N, V, 3], the geom of
+    each [N, V], and which entries are real [N, V] (worlds hold meshes of different sizes); V is at least
+    `width`."""
     env = self.env
     mj = env.sim.mj_model
-    geom_ids = env.scene["object"].indexing.geom_ids.tolist()
+    geom_ids = env.scene[entity].indexing.geom_ids.tolist()
     dataid = env.sim.model.geom_dataid[:, geom_ids].cpu()  # [N, G] int mesh id per world
     rows = []
     for world in range(env.num_envs):
@@ -132,7 +134,7 @@ class GraspOracle:
         verts.append(torch.from_numpy(mj.mesh_vert[adr:adr + num].copy()))
         owners.append(torch.full((num,), gid, dtype=torch.long))
       rows.append((torch.cat(verts), torch.cat(owners)))
-    width = max(len(v) for v, _ in rows)
+    width = max(width, *(len(v) for v, _ in rows))
     vertices = torch.zeros(env.num_envs, width, 3)
     geoms = torch.full((env.num_envs, width), geom_ids[0], dtype=torch.long)
     valid = torch.zeros(env.num_envs, width, dtype=torch.bool)
@@ -220,3 +222,22 @@ class GraspOracle:
                        torch.where((t < self._t_close + c.thumb_lead_s).unsqueeze(-1), self._thumb_closed,
                                    self._closed))
     return torch.cat([self._pose_action(pos, self._yaw), hand], dim=-1)
+
+
+class BinpackOracle(GraspOracle):
+  """The scripted grasp of each world's target object in the bin-packing scene (`binpack.BinpackEnv`):
+  `retarget` after the env's targets change; a world's script restarts with its episode clock."""
+
+  def __init__(self, env, goal: tuple[float, float, float], cfg: OracleCfg | None = None) -> None:
+    super().__init__(env, goal, cfg)
+    tables = [self._object_vertices(slot_name(k)) for k in range(env.num_slots)]
+    width = max(v.shape[1] for v, _, _ in tables)
+    tables = [self._object_vertices(slot_name(k), width) for k in range(env.num_slots)]
+    self._slot_vertices, self._slot_geoms, self._slot_valid = (torch.stack(t) for t in zip(*tables))
+    self.retarget()
+
+  def retarget(self) -> None:
+    """Grasp each world's current target (`env.target.slot`): call after the targets change."""
+    rows, slot = torch.arange(self.env.num_envs, device=self.env.device), self.env.target.slot
+    self._vertices, self._geoms = self._slot_vertices[slot, rows], self._slot_geoms[slot, rows]
+    self._valid = self._slot_valid[slot, rows]
