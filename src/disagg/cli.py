@@ -7,7 +7,7 @@ import sys
 
 import tyro
 
-from disagg.config import DistillCfg, EvalCfg, ExportCfg, PlanCfg, PlayCfg, PlotCfg, TrainCfg
+from disagg.config import BinpackCfg, DistillCfg, EvalCfg, ExportCfg, PlanCfg, PlayCfg, PlotCfg, TrainCfg
 
 QUIET_ENV = "MJLAB_WARP_QUIET"
 """Set to 0 to see Warp report every kernel module it loads or compiles."""
@@ -33,6 +33,13 @@ def evaluate(cfg: EvalCfg, argv: list[str]) -> int:
   from disagg.eval.evaluate import run_eval
 
   run_eval(cfg)
+  return 0
+
+
+def binpack(cfg: BinpackCfg, argv: list[str]) -> int:
+  from disagg.eval.binpack import run_binpack
+
+  run_binpack(cfg)
   return 0
 
 
@@ -100,7 +107,8 @@ def export(cfg: ExportCfg, argv: list[str]) -> int:
 
 
 COMMANDS = {"train": (TrainCfg, train), "distill": (DistillCfg, distill), "play": (PlayCfg, play),
-            "eval": (EvalCfg, evaluate), "plan": (PlanCfg, plan), "plot": (PlotCfg, plot), "export": (ExportCfg, export)}
+            "eval": (EvalCfg, evaluate), "binpack": (BinpackCfg, binpack), "plan": (PlanCfg, plan),
+            "plot": (PlotCfg, plot), "export": (ExportCfg, export)}
 
 
 def main(argv: list[str] | None = None) -> int:

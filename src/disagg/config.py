@@ -17,6 +17,8 @@ from disagg.rl.learner import LearnerCfg
 from disagg.rl.models import ModelCfg
 from disagg.runtime.topology import TopologyCfg, check_device
 from disagg.tasks.grasp import GraspTaskCfg
+from disagg.tasks.grasp.binpack import BinCfg, MachineCfg
+from disagg.tasks.grasp.objects import ObjectsCfg
 from disagg.tasks.grasp.env_cfg import EVAL_HOLD_S, EXTRA_OBS, TRAIN_HOLD_S
 from disagg.tasks.grasp.cameras import parse_resolution
 
@@ -138,6 +140,44 @@ class EvalCfg(ViewCfg):
   """Randomization ranges: 'terminal', 'current' (the checkpoint's ADR level) or an ADR progress in [0, 1]."""
   out: Path = Path("out/eval")
   """Folder for results.json, frames.png and video.mp4."""
+
+
+def _binpack_task() -> GraspTaskCfg:
+  # 30 objects of the default set's sizes (up to 0.12 m) do not fit the reachable table: at most 0.075 m, 35 do
+  return GraspTaskCfg(objects=ObjectsCfg(size_range=(0.04, 0.075)))
+
+
+@dataclass
+class BinpackCfg(TaskSelect):
+  """`disagg binpack`: DextrAH's bin-packing protocol: N objects on the table, the policy (or the scripted
+  grasp) lifts one, a state machine carries it to the bin, opens the hand and returns home; again."""
+
+  checkpoint: Path | None = None
+  """A `disagg train` (teacher) or `disagg distill` (student) checkpoint; its policy runs deterministically."""
+  actions: Literal["policy", "oracle"] = "policy"
+  """The checkpoint's policy, or the scripted grasp (palm actions, privileged object state)."""
+  objects: int = 30
+  """Objects on the table in each world (distinct, from the set)."""
+  objects_dir: Path | None = None
+  """Folder of OBJ/STL meshes to draw the objects from instead of the procedural set."""
+  attempts: int = 60
+  """Grasp attempts (at least; every world runs the same number, ceil(attempts / num_envs), fewer when its
+  table runs out of objects)."""
+  num_envs: int = field(default=4)
+  """Parallel worlds, each with its own table of objects."""
+  out: Path = Path("out/binpack")
+  """Folder for results.json, frames.png (world 0 at its first phase changes) and video.mp4 (world 0)."""
+  video_fps: int = 30
+  """Frame rate of the video (one frame every 60/video_fps policy steps)."""
+  bin: BinCfg = field(default_factory=BinCfg)
+  """The bin, and the table area the objects are laid out on."""
+  machine: MachineCfg = field(default_factory=MachineCfg)
+  """The state machine's thresholds and timings."""
+  env: GraspTaskCfg = field(default_factory=_binpack_task)
+  """Every other task knob (the object set's sizes default to 0.04-0.075 m here)."""
+
+  def resolved_task_cfg(self) -> GraspTaskCfg | None:
+    return TaskSelect.resolved_task_cfg(replace(self, objects=self.objects_dir))
 
 
 @dataclass

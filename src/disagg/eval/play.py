@@ -32,15 +32,19 @@ class Actor:
   """Where play's actions come from: zeros, uniform noise, the scripted grasp, or a checkpoint's actor (the
   mean of a `disagg train` policy or a `disagg distill` student, as deployed: its actor groups alone)."""
 
-  def __init__(self, cfg: ViewCfg, envs, env, task, checkpoint: Path | None) -> None:
-    """`cfg.actions` says where the actions come from unless a `checkpoint` is given."""
+  def __init__(self, cfg: ViewCfg, envs, env, task, checkpoint: Path | None, oracle=None) -> None:
+    """`cfg.actions` says where the actions come from unless a `checkpoint` is given; `oracle`: the scripted
+    grasp's class (default `GraspOracle`)."""
     self.cfg, self.envs = cfg, envs
     self.generator = torch.Generator(device=envs.device).manual_seed(cfg.seed)
     self.model = self.oracle = None
+    self.extras: dict[str, torch.Tensor] = {}
+    """The model's extra outputs of the last step (a student's auxiliary object position)."""
     if checkpoint is None and cfg.actions == "oracle":
-      from disagg.tasks.grasp.oracle import GraspOracle
+      if oracle is None:
+        from disagg.tasks.grasp.oracle import GraspOracle as oracle
 
-      self.oracle = GraspOracle(env, task.table.goal)
+      self.oracle = oracle(env, task.table.goal)
     if checkpoint is not None:
       from disagg.rl.export import zero_state
 
@@ -53,7 +57,7 @@ class Actor:
   def __call__(self, obs) -> torch.Tensor:
     n, dim = self.cfg.num_envs, self.envs.spec.action_dim
     if self.model is not None:
-      mean, self.state, _ = self.model.deploy_step(obs, self.state, self.starts)
+      mean, self.state, self.extras = self.model.deploy_step(obs, self.state, self.starts)
       return mean.clamp(-self.clip, self.clip) if self.clip > 0 else mean  # as training sent them
     if self.oracle is not None:
       return self.oracle()
