@@ -9,6 +9,7 @@ A line fitted through the world counts splits memory into a fixed part and a per
 
   python benchmarks/env_throughput.py --device cpu --num-envs 4 16 64 --steps 20
   python benchmarks/env_throughput.py --device cuda --num-envs 256 1024 4096 --steps 100
+  python benchmarks/env_throughput.py --device cpu --num-envs 1 4 --variants State "Binpack30 State"
 """
 
 from __future__ import annotations
@@ -22,12 +23,15 @@ import sys
 import time
 
 VARIANTS = {
-  "State": ("Disagg-Grasp-KukaAllegro-State", "160x120"),
-  "Depth 80x60": ("Disagg-Grasp-KukaAllegro-Depth", "80x60"),
-  "Depth 160x120": ("Disagg-Grasp-KukaAllegro-Depth", "160x120"),
-  "Depth 320x240": ("Disagg-Grasp-KukaAllegro-Depth", "320x240"),
-  "StereoRGB 160x120": ("Disagg-Grasp-KukaAllegro-StereoRGB", "160x120"),
+  "State": ("Disagg-Grasp-KukaAllegro-State", "160x120", 0),
+  "Depth 80x60": ("Disagg-Grasp-KukaAllegro-Depth", "80x60", 0),
+  "Depth 160x120": ("Disagg-Grasp-KukaAllegro-Depth", "160x120", 0),
+  "Depth 320x240": ("Disagg-Grasp-KukaAllegro-Depth", "320x240", 0),
+  "StereoRGB 160x120": ("Disagg-Grasp-KukaAllegro-StereoRGB", "160x120", 0),
+  "Binpack30 State": ("Disagg-Grasp-KukaAllegro-State", "160x120", 30),
+  "Binpack30 Depth 160x120": ("Disagg-Grasp-KukaAllegro-Depth", "160x120", 30),
 }
+"""Name -> (task, resolution, objects per world: 0 for the grasp task's one, else the bin-packing scene's)."""
 
 
 def _memory_bytes(device: str, peak: bool = False) -> int:
@@ -64,7 +68,7 @@ def worker(variant: str, num_envs: int, steps: int, warmup: int, device: str) ->
 
   from disagg.tasks import make_env, task_cfg
 
-  task, resolution = VARIANTS[variant]
+  task, resolution, objects = VARIANTS[variant]
   if device.startswith("cuda"):
     torch.cuda.init()
   before = _memory_bytes(device)
@@ -74,7 +78,15 @@ def worker(variant: str, num_envs: int, steps: int, warmup: int, device: str) ->
     reset_peak()
   cfg = task_cfg(task)
   cfg.camera.resolution = resolution
-  env = make_env(task, num_envs, device=device, cfg=cfg, seed=0)
+  if objects:  # the bin-packing scene as `disagg binpack` builds it (its objects' default sizes)
+    from disagg.config import BinpackCfg
+    from disagg.tasks.grasp.binpack import make_binpack_env
+
+    binpack = BinpackCfg()
+    cfg.objects = binpack.env.objects
+    env = make_binpack_env(cfg, binpack.bin, num_envs, objects, device=device)
+  else:
+    env = make_env(task, num_envs, device=device, cfg=cfg, seed=0)
   env.reset()
   action = torch.zeros(num_envs, env.action_manager.total_action_dim, device=env.device)
   for _ in range(warmup):

@@ -191,8 +191,7 @@ class BinpackEnv(GraspEnv):
     table = slot_objects(self.num_envs, num_objects, len(objects))
     self.slot_index = torch.tensor(table, device=self.device)  # [W, N] int64
     self.target = TargetObject(self)
-    self.object_index = self.target.object_index
-    self._lay_out(torch.arange(self.num_envs, device=self.device))
+    self.object_index = self.target.object_index  # the objects are laid out by every reset
 
   def set_target(self, worlds: torch.Tensor, slots: torch.Tensor) -> None:
     """Make slot `slots[i]` the target of world `worlds[i]`."""
@@ -201,7 +200,7 @@ class BinpackEnv(GraspEnv):
 
   def _reset_idx(self, env_ids: torch.Tensor | None = None) -> None:
     super()._reset_idx(env_ids)
-    if getattr(self, "slots", None) is not None:  # not during construction: `_lay_out` follows it
+    if getattr(self, "slots", None) is not None:  # not while mjlab builds the env
       self._lay_out(torch.arange(self.num_envs, device=self.device) if env_ids is None else env_ids)
 
   def _lay_out(self, worlds: torch.Tensor) -> None:
