@@ -214,7 +214,7 @@ def run_binpack(cfg: BinpackCfg) -> dict:
       height = next(iter(actor.extras.values()))[:, 2]  # its one auxiliary output: the object position
       carried = env.object_positions()[..., 2].argmax(dim=-1)  # the object it lifted: the highest
     else:
-      height, carried = mdp.object_pos(env)[:, 2], env.target.slot
+      height, carried = mdp.object_pos(env)[:, 2], env.binpack_target.slot
     logged, judged = len(machine.log), len(machine.attempts)
     engaged = machine.advance(height, carried)
     if actor.oracle is not None and bool(engaged.any()):

@@ -173,8 +173,8 @@ class TargetObject:
 
 class BinpackEnv(GraspEnv):
   """The grasp env over the bin-packing scene: `slots` (the N object entities), `slot_index` [W, N] (their
-  set indices), `target` (each world's target slot; the policy's observed object), `object_positions`,
-  `in_bin`, `on_table`."""
+  set indices), `binpack_target` (each world's target slot: the policy's observed object), `object_positions`,
+  `in_bin`, `on_table`. Every reset lays its worlds' objects out anew."""
 
   def __init__(self, cfg, device: str, task: GraspTaskCfg, bin_cfg: BinCfg, num_objects: int,
                seed: int = 0) -> None:
@@ -184,19 +184,19 @@ class BinpackEnv(GraspEnv):
     self._sizes = torch.tensor([o.size for o in objects])
     self._cells = torch.tensor(grid_cells(bin_cfg, float(self._sizes.max())))  # [C, 2]
     self._layout_rng = torch.Generator().manual_seed(seed)
-    self.target = None  # the managers built in super().__init__ read entity "object"
+    self.binpack_target = None  # the managers built in super().__init__ read entity "object"
     super().__init__(cfg, device=device, goal=task.table.goal, success_threshold=task.rewards.success_threshold,
                      num_objects=len(objects))
     self.slots = [self.scene[slot_name(k)] for k in range(num_objects)]
     table = slot_objects(self.num_envs, num_objects, len(objects))
     self.slot_index = torch.tensor(table, device=self.device)  # [W, N] int64
-    self.target = TargetObject(self)
-    self.object_index = self.target.object_index  # the objects are laid out by every reset
+    self.binpack_target = TargetObject(self)
+    self.object_index = self.binpack_target.object_index
 
   def set_target(self, worlds: torch.Tensor, slots: torch.Tensor) -> None:
     """Make slot `slots[i]` the target of world `worlds[i]`."""
-    self.target.slot[worlds] = slots
-    self.object_index = self.target.object_index
+    self.binpack_target.slot[worlds] = slots
+    self.object_index = self.binpack_target.object_index
 
   def _reset_idx(self, env_ids: torch.Tensor | None = None) -> None:
     super()._reset_idx(env_ids)

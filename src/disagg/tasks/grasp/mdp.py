@@ -21,7 +21,7 @@ def _robot(env):
 
 def _object(env):
   """The object the policy is given: entity "object", or in the bin-packing scene each world's target."""
-  target = getattr(env, "target", None)
+  target = getattr(env, "binpack_target", None)
   return env.scene["object"] if target is None else target
 
 
@@ -121,7 +121,7 @@ def object_pose_vel(env) -> torch.Tensor:
 def object_index(env, num_objects: int, env_offset: int) -> torch.Tensor:
   """[N] int64 the object each world holds (`objects.object_indices`: global env index mod K), or in the
   bin-packing scene each world's target."""
-  target = getattr(env, "target", None)
+  target = getattr(env, "binpack_target", None)
   if target is not None:
     return target.object_index
   return (torch.arange(env.num_envs, device=env.device) + env_offset) % num_objects

@@ -237,7 +237,7 @@ class BinpackOracle(GraspOracle):
     self.retarget()
 
   def retarget(self) -> None:
-    """Grasp each world's current target (`env.target.slot`): call after the targets change."""
-    rows, slot = torch.arange(self.env.num_envs, device=self.env.device), self.env.target.slot
+    """Grasp each world's current target (`env.binpack_target.slot`): call after the targets change."""
+    rows, slot = torch.arange(self.env.num_envs, device=self.env.device), self.env.binpack_target.slot
     self._vertices, self._geoms = self._slot_vertices[slot, rows], self._slot_geoms[slot, rows]
     self._valid = self._slot_valid[slot, rows]
