@@ -66,12 +66,11 @@ class StateMachine:
     b = env.bin_cfg
     self.above_bin = torch.tensor([b.center[0], b.center[1], m.carry_height], device=dev)
     self.table_center = torch.tensor(table_center, device=dev)
-    self.log: list[tuple[float, int, str]] = []
+    self.log: list[tuple[float, int, str]] = [(0.0, w, PHASES[RETURN]) for w in range(n)]
     """(time [s], world, phase entered) of every change."""
     self.attempts: list[dict] = []
-    """One entry per judged attempt: world, object (set index; -1: unknown), outcome, duration [s]."""
+    """One entry per judged attempt: world, object (set index), outcome, duration [s]."""
     self.time = 0.0
-    self.log += [(0.0, w, PHASES[RETURN]) for w in range(n)]
 
   def actions(self, policy_actions: torch.Tensor) -> torch.Tensor:
     """[N, 11] what each world sends: the policy's actions in POLICY, the machine's motion otherwise."""
@@ -99,7 +98,6 @@ class StateMachine:
     each world lifted [N]; returns [N] bool, the worlds whose policy engages now (state to reset)."""
     m, env, dt = self.m, self.env, self.env.step_dt
     self.time += dt
-    running = self.phase != DONE
     self.phase_t += dt
     self.attempt_t = torch.where(self.active, self.attempt_t + dt, self.attempt_t)
     palm = mdp.hand_points(env)[:, 0]
@@ -123,7 +121,7 @@ class StateMachine:
     home = (palm - self.home).norm(dim=-1) < m.home_tolerance
     arrived = (phase == RETURN) & (((self.phase_t >= m.settle_s) & home) | (self.phase_t >= m.motion_timeout_s))
     self._judge(arrived & self.active, target)
-    return self._engage(arrived & running)
+    return self._engage(arrived)
 
   def _judge(self, worlds: torch.Tensor, target: torch.Tensor) -> None:
     if not bool(worlds.any()):
