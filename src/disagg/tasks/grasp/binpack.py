@@ -53,12 +53,13 @@ class BinCfg:
   """Upper corner (x, y) of that area [m]."""
   gap: float = 0.01
   """Space between neighbouring cells' largest objects [m]."""
-  contacts_per_object: int = 4
+  contacts_per_object: int = 10
   """Contacts per world allocated per object, on top of the grasp task's `nconmax` (30 objects at rest
-  measured ~50 contacts per world in all: see docs/binpack.md)."""
-  rows_per_object: int = 16
+  measured ~50 contacts per world, but the oracle's grasp among them overflowed 4 per object: 283 needed
+  with 2 worlds; see docs/binpack.md)."""
+  rows_per_object: int = 48
   """Constraint rows per world allocated per object, on top of the grasp task's `njmax` (30 objects at rest
-  measured ~260 rows per world in all)."""
+  measured ~260 rows per world; raised with the contacts, ~4 rows per elliptic contact)."""
 
   def __post_init__(self) -> None:
     if min(self.inner) <= 0:
