@@ -56,8 +56,9 @@ def test_settings_left_out_are_taken_and_said_given_ones_kept_and_the_hold_is_th
 ])
 def test_a_contradicting_task_resolution_or_action_space_is_refused_by_name(given, message):
   cfg = EvalCfg(checkpoint=CKPT, **given)
+  state = {"task": STATE, "task_cfg": asdict(_trained()), "spec": {"obs": [{"name": "depth", "shape": [1, 60, 80]}]}}
   with pytest.raises(ValueError, match=message.replace("(", r"\(")):
-    take_from_checkpoint(cfg, {"task": STATE, "task_cfg": asdict(_trained())}, CKPT, "--checkpoint")
+    take_from_checkpoint(cfg, state, CKPT, "--checkpoint")
 
 
 def test_distillation_keeps_its_task_and_takes_the_teachers_resolution():
@@ -65,3 +66,16 @@ def test_distillation_keeps_its_task_and_takes_the_teachers_resolution():
   taken = take_from_checkpoint(cfg, {"task": DEPTH, "task_cfg": asdict(_trained(kind="depth"))}, CKPT, "--teacher",
                                take_task=False)
   assert cfg.task == DistillCfg.task and "--resolution 80x60" in taken
+
+
+def test_a_policy_that_reads_no_image_takes_any_resolution():
+  """A State teacher trained at 160x120 (its cameras unobserved) distils or plays at 80x60."""
+  trained = _trained(kind="state")
+  trained.camera.resolution = "160x120"
+  state = {"task": STATE, "task_cfg": asdict(trained), "spec": {"obs": [{"name": "object", "shape": [8]}]}}
+  cfg = DistillCfg(teacher=CKPT, resolution="80x60")
+  take_from_checkpoint(cfg, state, CKPT, "--teacher", take_task=False)
+  assert cfg.resolution == "80x60"
+  with pytest.raises(ValueError, match="--resolution 80x60: --checkpoint ckpt.pt was trained with"):
+    take_from_checkpoint(EvalCfg(checkpoint=CKPT, task=STATE, resolution="80x60"),
+                         {**state, "spec": {"obs": [{"name": "depth", "shape": [1, 120, 160]}]}}, CKPT, "--checkpoint")

@@ -23,7 +23,8 @@ IMAGE_GROUPS = ("depth", "stereo_rgb")
 """Observation groups whose last two dimensions are the camera's (height, width)."""
 LAYOUT = {"camera.resolution": "--resolution", "action": "--action"}
 """Task knobs that decide what the policy reads or sends: a given value other than the checkpoint's is refused
-(flag named as the top-level one; `--env.camera.resolution` and `--env.action` say the same)."""
+(flag named as the top-level one; `--env.camera.resolution` and `--env.action` say the same). The resolution
+only where the policy reads an image: a State policy's cameras are only filmed."""
 COMMAND_OWN = ("kind", "rewards.hold_s")
 """Task knobs never taken: the kind follows --task, the success hold is the command's own (eval's is 2 s)."""
 
@@ -105,6 +106,8 @@ def take_from_checkpoint(cfg, state: dict, path: Path, flag: str, take_task: boo
   trained = trained_task_cfg(state)
   if trained is None or cfg.task not in GRASP_TASKS:
     return taken
+  images = any(g["name"] in IMAGE_GROUPS for g in state.get("spec", {}).get("obs", []))
+  layout = LAYOUT if images else {k: v for k, v in LAYOUT.items() if k != "camera.resolution"}
   top = {"camera.resolution": cfg.resolution, "action": cfg.action}
   given = _leaves(cfg.env)
   defaults = _leaves(GraspTaskCfg(kind=cfg.env.kind))
@@ -113,7 +116,7 @@ def take_from_checkpoint(cfg, state: dict, path: Path, flag: str, take_task: boo
       continue
     asked = top.get(name) if top.get(name) is not None else (given[name] if given[name] != defaults[name] else None)
     if name in LAYOUT:
-      if asked is not None and asked != value:
+      if asked is not None and asked != value and name in layout:
         raise ValueError(f"{LAYOUT[name]} {asked}: {where} was trained with {LAYOUT[name]} {value} (leave it out "
                          f"to take it)")
       if asked is None and value != defaults[name]:
