@@ -253,8 +253,8 @@ def test_unknown_format_and_an_out_that_is_a_file_are_refused(exports, tmp_path,
 
 def test_an_export_that_fails_its_check_is_not_written(exports, tmp_path, monkeypatch):
   root, _ = exports
-  monkeypatch.setattr("disagg.rl.export.check", lambda *args: {"action": 3e-3})
-  with pytest.raises(ValueError, match=r"differs from PyTorch by more than 0.0001 \(action 3.0e-03\); nothing written"):
+  monkeypatch.setattr("disagg.rl.export.check", lambda *args: {"random": {"action": 3e-3}})
+  with pytest.raises(ValueError, match=r"more than 0.0001 \(action \(random\) 3.0e-03\); nothing written"):
     export(root / "mlp.pt", "torchscript", tmp_path / "out")
   assert not (tmp_path / "out").exists()
 
