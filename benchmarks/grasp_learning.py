@@ -9,9 +9,12 @@ checkpoints), and can go on in later parts (`--resume`: from the log folder's la
 whole). It then reads the TensorBoard scalars back and prints, per iteration, the mean of every reward
 term, the episode return and the success rates, as a table (table.md), a PNG plot (learning.png), and
 plays the final policy (`disagg play --checkpoint`: OUT/play/frames.png and video.mp4).
+`--task depth` runs the paper's depth teacher (`--resolution`, default 80x60) under the same protocol: the
+task's CNN encoder in front of the same MLPs.
 Whatever it shows is the figure: nothing here is tuned to make it look good.
 
   python benchmarks/grasp_learning.py --minutes 100 --out out/grasp_learning
+  python benchmarks/grasp_learning.py --task depth --minutes 60 --out out/grasp_learning_depth
   python benchmarks/grasp_learning.py --minutes 60 --out out/grasp_learning --resume   # a second part
 """
 
@@ -25,18 +28,21 @@ import sys
 import time
 from pathlib import Path
 
-TASK = "Disagg-Grasp-KukaAllegro-State"
+TASKS = {"state": "Disagg-Grasp-KukaAllegro-State", "depth": "Disagg-Grasp-KukaAllegro-Depth"}
+"""--task -> the registered task: the State teacher, or the paper's depth teacher (its CNN, then the MLPs)."""
 COLUMNS = ("episode/return", "episode/length", "success/instant", "episode/success")
 """Scalars shown besides every `reward_terms/*`."""
 
 
 def train(args: argparse.Namespace, log_dir: Path) -> int:
-  cmd = [sys.executable, "-m", "disagg.cli", "train", "--task", TASK, "--action", "palm", "--device", args.device,
+  cmd = [sys.executable, "-m", "disagg.cli", "train", "--task", TASKS[args.task], "--action", "palm", "--device", args.device,
          "--num-envs", str(args.num_envs), "--sims", str(args.sims), "--iterations", str(args.iterations),
          "--seed", str(args.seed), "--log-dir", str(log_dir), "--env.objects.num-objects", str(args.objects),
          "--learner.model.actor-rnn-hidden", "0", "--learner.model.critic-rnn-hidden", "0",
          "--learner.model.actor-mlp", *map(str, args.actor_mlp), "--learner.model.critic-mlp",
          *map(str, args.critic_mlp)]
+  if args.task == "depth":
+    cmd += ["--resolution", args.resolution]
   if args.resume:
     last = log_dir / "last.pt"
     if not last.is_file():
@@ -92,6 +98,9 @@ def plot(scalars: dict[str, list[tuple[int, float]]], path: Path) -> None:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--task", choices=list(TASKS), default="state",
+                      help="the State teacher, or the depth teacher (CNN -> MLP) at --resolution")
+  parser.add_argument("--resolution", default="80x60", help="the depth teacher's image size (WxH)")
   parser.add_argument("--num-envs", type=int, default=128, help="parallel envs per sim (as many as the machine allows)")
   parser.add_argument("--sims", type=int, default=2, help="simulator ranks beside the learner (0: colocated)")
   parser.add_argument("--objects", type=int, default=10, help="object subset: the first K procedural objects")
@@ -119,7 +128,7 @@ def main() -> None:
     sys.exit(f"grasp_learning: the run wrote no scalars (exit {code})")
   iterations = len(scalars.get("perf/env_steps_per_s", []))
   rate = [v for _, v in scalars.get("perf/env_steps_per_s", [])][1:]
-  print(f"\n{TASK}, palm actions, {args.sims} sims x {args.num_envs} envs, {args.objects} objects, on {args.device} "
+  print(f"\n{TASKS[args.task]}" + (f" {args.resolution}" if args.task == "depth" else "") + ", palm actions, {args.sims} sims x {args.num_envs} envs, {args.objects} objects, on {args.device} "
         f"({os.cpu_count()} cores), seed {args.seed}, "
         f"{iterations} iterations in {(time.perf_counter() - start) / 60:.1f} min"
         + (f", {sum(rate) / len(rate):.0f} env-steps/s" if rate else "") + f", train exit {code}")
@@ -129,7 +138,7 @@ def main() -> None:
   plot(scalars, args.out / "learning.png")
   print(f"plot: {args.out / 'learning.png'}")
   if args.video_steps > 0:  # the final policy, as a user would watch it
-    subprocess.run([sys.executable, "-m", "disagg.cli", "play", "--task", TASK, "--action", "palm", "--device",
+    subprocess.run([sys.executable, "-m", "disagg.cli", "play", "--task", TASKS[args.task], "--action", "palm", "--device",
                     args.device, "--env.objects.num-objects", str(args.objects), "--checkpoint",
                     str(args.out / "run" / "last.pt"), "--num-envs", "4", "--grid-worlds", "4", "--steps",
                     str(args.video_steps), "--out", str(args.out / "play")], check=False,

@@ -11,7 +11,10 @@ grasp / random actions as references. Per episode it records, over its steps:
   success  the object within the success threshold of the goal (`success/instant`'s flag)
 
 and prints the share of episodes reaching each stage, with the median closest hand distance and the median
-highest lift.
+highest lift. It also splits the steps by where the object and hand are at each one (far: hand beyond
+--reach-m; near: within it, object not lifted; lifted: --lift-m above rest, away from the goal; carry:
+within --carry-m of the goal) and prints each phase's share of steps and its mean reward per step, term by
+term (weighted, before mjlab's dt scaling): what a learner gains by moving from one phase to the next.
 
   python benchmarks/grasp_stages.py --checkpoint docs/grasp_learning/run/last.pt --num-envs 16
   python benchmarks/grasp_stages.py --task Disagg-Grasp-KukaAllegro-State --actions oracle --num-envs 16
@@ -26,6 +29,7 @@ import torch
 from tqdm import tqdm
 
 STAGES = ("reach", "contact", "lift", "carry", "success")
+PHASES = ("far", "near", "lifted", "carry")
 SETTLE_S = 1.0
 """The object's resting height is its lowest in the episode's first second (it is dropped onto the table)."""
 
@@ -55,6 +59,9 @@ def measure(args: argparse.Namespace) -> dict:
   closest = torch.full((n,), float("inf"), device=device)  # [N] m
   rest = torch.full((n,), float("inf"), device=device)  # [N] resting height, m
   highest = torch.zeros(n, device=device)  # [N] highest lift above rest, m
+  terms = env.reward_manager.active_terms
+  phase_reward = torch.zeros(len(PHASES), len(terms), device=device)  # summed weighted reward per step
+  phase_steps = torch.zeros(len(PHASES), device=device)
   obs = envs.reset()
   for step in tqdm(range(envs.spec.episode_length), desc="grasp stages", unit="step"):
     batch = envs.step(actor(obs))
@@ -75,12 +82,22 @@ def measure(args: argparse.Namespace) -> dict:
     reached["lift"] |= now & (step >= settle_steps) & (lift >= args.lift_m)
     reached["carry"] |= now & (d_goal <= args.carry_m)
     reached["success"] |= live & batch.success  # the step's own flag, before any reset
+    phase = torch.where(d_goal <= args.carry_m, 3, torch.where((step >= settle_steps) & (lift >= args.lift_m), 2,
+                        torch.where(d_hand <= args.reach_m, 1, 0)))  # [N]
+    rewards = env.reward_manager._step_reward  # [N, terms] weight x value of this step (mjlab's, before dt)
+    for k in range(len(PHASES)):
+      mask = now & (phase == k)
+      phase_steps[k] += mask.sum()
+      phase_reward[k] += rewards[mask].sum(dim=0)
     live &= ~batch.done
     if not bool(live.any()):
       break
   return {"source": f"policy {cfg.checkpoint}" if cfg.checkpoint else f"{cfg.actions} actions", "episodes": n,
           "adr": args.adr, **{s: float(reached[s].float().mean()) for s in STAGES},
-          "closest_hand_m": float(closest.median()), "highest_lift_m": float(highest.median())}
+          "closest_hand_m": float(closest.median()), "highest_lift_m": float(highest.median()),
+          "phases": {p: {"share": float(phase_steps[k] / phase_steps.sum()),
+                         **{t: float(phase_reward[k, i] / phase_steps[k]) if phase_steps[k] else None
+                            for i, t in enumerate(terms)}} for k, p in enumerate(PHASES)}}
 
 
 def main() -> None:
@@ -105,6 +122,12 @@ def main() -> None:
   print(f"\n{r['source']}, {r['episodes']} episodes at ADR {r['adr']}: "
         + ", ".join(f"{s} {r[s]:.2f}" for s in STAGES)
         + f"; median closest hand {r['closest_hand_m'] * 100:.1f} cm, median highest lift {r['highest_lift_m'] * 100:.1f} cm")
+  terms = [t for t in next(iter(r["phases"].values())) if t != "share"]
+  print("\n| phase | share of steps | reward per step | " + " | ".join(terms) + " |\n" + "|---" * (len(terms) + 3) + "|")
+  for name, row in r["phases"].items():
+    cells = [f"{row[t]:.4f}" if row[t] is not None else "-" for t in terms]
+    total = f"{sum(row[t] for t in terms):.4f}" if row[terms[0]] is not None else "-"
+    print(f"| {name} | {row['share']:.2f} | {total} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
