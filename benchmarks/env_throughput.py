@@ -78,13 +78,10 @@ def worker(variant: str, num_envs: int, steps: int, warmup: int, device: str) ->
     reset_peak()
   cfg = task_cfg(task)
   cfg.camera.resolution = resolution
-  if objects:  # the bin-packing scene as `disagg binpack` builds it (its objects' default sizes)
-    from disagg.config import BinpackCfg
-    from disagg.tasks.grasp.binpack import make_binpack_env
+  if objects:
+    from disagg.tasks.grasp.binpack import make_default_scene
 
-    binpack = BinpackCfg()
-    cfg.objects = binpack.env.objects
-    env = make_binpack_env(cfg, binpack.bin, num_envs, objects, device=device)
+    env = make_default_scene(cfg, num_envs, objects, device=device)
   else:
     env = make_env(task, num_envs, device=device, cfg=cfg, seed=0)
   env.reset()

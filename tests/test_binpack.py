@@ -100,3 +100,129 @@ def test_a_checkpoint_of_another_task_is_refused(tmp_path, capsys):
                "--out", str(out)]) == 2
   assert f"--checkpoint {tmp_path / 'toy.pt'}: trained on observations" in capsys.readouterr().err
   assert not out.exists()
+
+
+STEREO = "Disagg-Grasp-KukaAllegro-StereoRGB"
+LOW, HIGH = 0.3, 0.6
+"""Object heights the student's patched aux head reports: below and above the hand-over's 0.45 m."""
+
+
+def write_meshes(folder):
+  """A cube (OBJ) and a tetrahedron (STL), in arbitrary units: the set rescales them."""
+  import trimesh
+
+  folder.mkdir()
+  trimesh.creation.box((1.0, 1.0, 1.0)).export(folder / "cube.obj")
+  trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
+                  faces=[[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]).export(folder / "tetra.stl")
+  return folder
+
+
+def save_student(path, spec):
+  """The smallest stereo student, saved in `disagg distill`'s checkpoint layout for `spec` (the task's groups
+  plus the aux head's target, `object_pos`, as a distillation env emits it)."""
+  from dataclasses import asdict, replace
+
+  from disagg.envs.spec import ObsSpec
+  from disagg.rl import ModelCfg
+  from disagg.rl.distill import CHECKPOINT_VERSION
+  from disagg.rl.student import STUDENT_KIND, Student, StudentCfg, default_student_groups
+
+  torch.manual_seed(0)
+  spec = replace(spec, obs=(*spec.obs, ObsSpec("object_pos", (3,), "float32")))
+  cfg = StudentCfg(encoder="cnn", rnn_layer_norm=False, skip_input=False, aux_mlp=(16,),
+                   model=ModelCfg(conv_channels=(4, 8), embedding_dim=8, actor_rnn_hidden=16, actor_rnn_layers=1,
+                                  actor_mlp=(16,)))
+  groups = default_student_groups(spec)
+  student = Student(spec, cfg, groups, aux_dim=3)
+  torch.save({"kind": STUDENT_KIND, "version": CHECKPOINT_VERSION, "iteration": 1, "task": STEREO,
+              "student": student.state_dict(), "spec": spec.to_dict(), "groups": {"actor": groups},
+              "config": {"student": asdict(cfg), "clip_actions": 1.0}}, path)
+
+
+@pytest.fixture(scope="module")
+def mesh_scene(tmp_path_factory):
+  """A stereo bin-packing world of 2 objects from a folder of a cube and a tetrahedron, as binpack builds it."""
+  from disagg.envs import LocalEnvs
+  from disagg.tasks import task_cfg
+  from disagg.tasks.grasp.binpack import default_scene_task, make_binpack_env
+
+  folder = write_meshes(tmp_path_factory.mktemp("meshes") / "meshes")
+  task = default_scene_task(task_cfg(STEREO))
+  task.camera.resolution = "80x60"
+  task.objects.objects_dir = folder
+  env = make_binpack_env(task, BinCfg(), num_envs=1, num_objects=2)
+  return folder, env, LocalEnvs(env).spec
+
+
+def test_the_objects_come_from_the_folders_meshes(mesh_scene):
+  """World 0's slot k holds mesh k of the folder (sorted by name): its geoms use that file's meshes."""
+  import mujoco
+
+  from disagg.tasks.grasp.binpack import slot_name
+
+  _, env, _ = mesh_scene
+  m = env.sim.mj_model
+  dataid = env.sim.model.geom_dataid[0].cpu()  # [geoms] world 0's mesh of each geom
+  for k, (stem, vertices) in enumerate((("cube", 8), ("tetra", 4))):
+    geoms = [i for i in range(m.ngeom) if m.geom(i).name.startswith(f"{slot_name(k)}/")
+             and m.geom_type[i] == mujoco.mjtGeom.mjGEOM_MESH]
+    meshes = [int(dataid[i]) for i in geoms]
+    assert {m.mesh(j).name for j in meshes} == {f"{slot_name(k)}/{stem}/{stem}_visual", f"{slot_name(k)}/{stem}/{stem}_c0"}
+    assert all(m.mesh_vertnum[j] == vertices for j in meshes)
+
+
+@pytest.fixture(scope="module")
+def student_run(mesh_scene, tmp_path_factory):
+  """`disagg binpack` of a stereo student on the folder's 2 objects, 1 world, 2 attempts, short timings; its aux
+  head's real output with the height replaced: LOW until the policy has run one attempt (its state starts went
+  false once), then HIGH, so the first attempt times out and the second hands over at its first step."""
+  from disagg.rl.student import Student
+
+  folder, _, spec = mesh_scene
+  root = tmp_path_factory.mktemp("student")
+  save_student(root / "student.pt", spec)
+  real, seen = Student.deploy_step, {"ran": False, "aux": []}
+
+  def deploy_step(self, obs, state, starts):
+    mean, state, extras = real(self, obs, state, starts)
+    aux = extras["object_pos"].clone()
+    seen["aux"].append(aux)
+    seen["ran"] |= not bool(starts.all())
+    aux[:, 2] = HIGH if seen["ran"] and bool(starts.all()) else LOW
+    return mean, state, {"object_pos": aux}
+
+  patch = pytest.MonkeyPatch()
+  patch.setattr(Student, "deploy_step", deploy_step)
+  try:
+    code = main(["binpack", "--task", STEREO, "--device", "cpu", "--checkpoint", str(root / "student.pt"),
+                 "--objects-dir", str(folder), "--objects", "2", "--num-envs", "1", "--attempts", "2",
+                 "--machine.attempt-s", "0.05", "--machine.settle-s", "0.1", "--machine.motion-timeout-s", "0.15",
+                 "--machine.release-s", "0.05", "--out", str(root / "out")])
+  finally:
+    patch.undo()
+  return code, json.loads((root / "out" / "results.json").read_text()), seen
+
+
+def test_a_students_aux_head_hands_over_and_a_low_one_times_out(student_run):
+  code, results, seen = student_run
+  assert code == 0 and results["source"].startswith("student ")
+  assert all(a.shape == (1, 3) and torch.isfinite(a).all() for a in seen["aux"])  # the head's real output
+  phases = [p for _, p in results["phase_log_world0"]]
+  # the objects lie on the table (~0.28 m): only the aux head's HIGH starts the carry
+  assert phases == ["return", "policy", "return", "policy", "carry", "release", "return", "done"], phases
+  outcomes = [a["outcome"] for a in results["attempt_log"]]
+  assert outcomes == ["not_grasped", "dropped_on_carry"], outcomes  # nothing was in the hand when it opened
+  assert {row["object"] for row in results["per_object"]} <= {0, 1}  # the folder's two meshes
+
+
+@pytest.mark.parametrize("make, message", [
+  (lambda d: d / "missing", "--objects-dir {}: not a folder"),
+  (lambda d: d, "--objects-dir {}: holds no .obj/.stl meshes"),
+])
+def test_a_missing_or_empty_objects_dir_is_refused_by_name(tmp_path, capsys, make, message):
+  folder = make(tmp_path)
+  out = tmp_path / "binpack"
+  assert main(["binpack", *SMALL, "--actions", "oracle", "--objects-dir", str(folder), "--out", str(out)]) == 2
+  assert message.format(folder) in capsys.readouterr().err
+  assert not out.exists()

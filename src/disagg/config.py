@@ -18,8 +18,7 @@ from disagg.rl.models import ModelCfg
 from disagg.rl.student import StudentCfg
 from disagg.runtime.topology import TopologyCfg, check_device
 from disagg.tasks.grasp import GraspTaskCfg
-from disagg.tasks.grasp.binpack import BinCfg, MachineCfg
-from disagg.tasks.grasp.objects import ObjectsCfg
+from disagg.tasks.grasp.binpack import BinCfg, MachineCfg, default_scene_task
 from disagg.tasks.grasp.env_cfg import EVAL_HOLD_S, EXTRA_OBS, TRAIN_HOLD_S
 from disagg.tasks.grasp.cameras import parse_resolution
 
@@ -144,8 +143,7 @@ class EvalCfg(ViewCfg):
 
 
 def _binpack_task() -> GraspTaskCfg:
-  # 30 objects of the default set's sizes (up to 0.12 m) do not fit the reachable table: at most 0.075 m, 35 do
-  return GraspTaskCfg(objects=ObjectsCfg(size_range=(0.04, 0.075)))
+  return default_scene_task(GraspTaskCfg())
 
 
 @dataclass

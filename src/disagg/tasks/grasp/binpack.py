@@ -15,7 +15,7 @@ privileged object pose, its one-hot and scale, and the `object_pos` group follow
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import SimpleNamespace
 
 import mujoco
@@ -27,6 +27,11 @@ from disagg.tasks.grasp import mdp
 from disagg.tasks.grasp.env import GraspEnv
 from disagg.tasks.grasp.env_cfg import SCENE_ENTITY, SUCCESS_TERM, GraspTaskCfg, make_env_cfg, scene_spec
 from disagg.tasks.grasp.objects import ObjectMesh, load_objects, object_spec
+
+SIZE_RANGE = (0.04, 0.075)
+"""Object sizes of the bin-packing scene by default [m]: 30 objects of the grasp task's sizes (up to 0.12 m)
+do not fit the reachable table; at most 0.075 m, 35 do."""
+
 
 def slot_name(k: int) -> str:
   """The entity holding object slot k."""
@@ -94,7 +99,7 @@ def check_binpack(task: GraspTaskCfg, bin_cfg: BinCfg, num_objects: int) -> list
     raise ValueError(f"--objects {num_objects}: must be >= 1")
   if task.action != "palm":
     raise ValueError(f"--action {task.action}: bin packing's state machine drives the palm action space ('palm')")
-  objects = load_objects(task.objects)
+  objects = load_objects(task.objects, dir_flag="--objects-dir")
   if num_objects > len(objects):
     raise ValueError(f"--objects {num_objects}: the object set holds only {len(objects)} (a world's objects are "
                      "distinct): lower --objects or use a larger set")
@@ -243,6 +248,18 @@ def make_binpack_env(task: GraspTaskCfg, bin_cfg: BinCfg, num_envs: int, num_obj
   cfg = make_binpack_env_cfg(task, bin_cfg, num_envs, num_objects)
   cfg.seed = seed
   return BinpackEnv(cfg, device=device, task=task, bin_cfg=bin_cfg, num_objects=num_objects, seed=seed)
+
+
+def default_scene_task(task: GraspTaskCfg) -> GraspTaskCfg:
+  """`task` with the bin-packing scene's default object sizes (`disagg binpack`'s without --env flags)."""
+  return replace(task, objects=replace(task.objects, size_range=SIZE_RANGE))
+
+
+def make_default_scene(task: GraspTaskCfg, num_envs: int, num_objects: int, device: str = "cpu",
+                       seed: int = 0) -> BinpackEnv:
+  """The bin-packing scene as `disagg binpack` builds it by default (its object sizes and bin): what
+  `benchmarks/env_throughput.py` and `disagg plan --scene binpack` measure."""
+  return make_binpack_env(default_scene_task(task), BinCfg(), num_envs, num_objects, device=device, seed=seed)
 
 
 @dataclass

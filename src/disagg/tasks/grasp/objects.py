@@ -159,14 +159,15 @@ def _decompose(mesh: trimesh.Trimesh, path: Path, cfg: ObjectsCfg) -> list[trime
   return hulls
 
 
-def folder_objects(cfg: ObjectsCfg) -> list[ObjectMesh]:
-  """Every OBJ/STL mesh in `cfg.objects_dir`, sorted by name, rescaled into `cfg.size_range`."""
+def folder_objects(cfg: ObjectsCfg, dir_flag: str = "--objects") -> list[ObjectMesh]:
+  """Every OBJ/STL mesh in `cfg.objects_dir`, sorted by name, rescaled into `cfg.size_range`; `dir_flag`: the
+  command's flag that named the folder."""
   folder = Path(cfg.objects_dir)
   if not folder.is_dir():
-    raise ObjectSetError(f"--objects {folder}: not a folder")
+    raise ObjectSetError(f"{dir_flag} {folder}: not a folder")
   paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
   if not paths:
-    raise ObjectSetError(f"--objects {folder}: holds no {'/'.join(MESH_SUFFIXES)} meshes")
+    raise ObjectSetError(f"{dir_flag} {folder}: holds no {'/'.join(MESH_SUFFIXES)} meshes")
   rng = np.random.default_rng(cfg.seed)
   objects = []
   for path in paths:
@@ -176,9 +177,9 @@ def folder_objects(cfg: ObjectsCfg) -> list[ObjectMesh]:
   return objects
 
 
-def load_objects(cfg: ObjectsCfg) -> list[ObjectMesh]:
-  """The object set `cfg` names, validated (errors name the offending file)."""
-  return folder_objects(cfg) if cfg.objects_dir is not None else procedural_objects(cfg)
+def load_objects(cfg: ObjectsCfg, dir_flag: str = "--objects") -> list[ObjectMesh]:
+  """The object set `cfg` names, validated (errors name the offending file, or `dir_flag` and the folder)."""
+  return folder_objects(cfg, dir_flag) if cfg.objects_dir is not None else procedural_objects(cfg)
 
 
 def _add_mesh(spec: mujoco.MjSpec, name: str, mesh: trimesh.Trimesh) -> None:
