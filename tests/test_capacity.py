@@ -288,3 +288,44 @@ def test_a_learner_past_its_memory_cap_reports_out_of_memory_and_the_caller_goes
   assert run(64)["storage_bytes"] > 64 * 16 * 60 * 80 * 2
   failed = run(4096)
   assert failed["out_of_memory"] and failed["error"]
+
+
+@pytest.fixture(scope="module")
+def scene_figures():
+  """The State task's figures for its grasp scene and for the bin-packing scene of 3 objects, measured as
+  `disagg plan` does but with the sims in this process (1 and 2 worlds, one step) and the learners made up
+  (their side does not depend on the scene); returns both and every child's arguments."""
+  from disagg.rl import ModelCfg, PPOCfg
+
+  calls = []
+
+  def child(args, **_):
+    calls.append(args)
+    if args["kind"] == "sim":
+      return measure.run_sim(**{k: v for k, v in args.items() if k != "kind"})
+    return {"weights_bytes": 3 * MB, "storage_bytes": 7 * MB * args["envs"], "envs": args["envs"],
+            "minibatch_peak_bytes": GB + 50 * MB * args["minibatch_envs"], "act_s": 0.5, "update_step_s": 0.25,
+            "method": "made up"}
+
+  with pytest.MonkeyPatch.context() as patch:
+    patch.setattr(measure, "in_child", child)
+    out = {scene: measure.measure_figures("Disagg-Grasp-KukaAllegro-State", None, ModelCfg(), PPOCfg(), "cpu",
+                                          sim_envs=(1, 2), sim_steps=1, warmup=0, sim_repeats=1, log=lambda _: None,
+                                          scene=scene, objects=objects)
+           for scene, objects in (("grasp", 1), ("binpack", 3))}
+  return out, calls
+
+
+def test_the_bin_packing_scene_costs_its_sims_more_per_world_and_the_figures_say_which(scene_figures):
+  figs, calls = scene_figures
+  grasp, binpack = figs["grasp"], figs["binpack"]
+  assert [(a["scene"], a["objects"], a["envs"]) for a in calls if a["kind"] == "sim"] == [
+    ("grasp", 1, 1), ("grasp", 1, 2), ("binpack", 3, 1), ("binpack", 3, 2)]
+  assert (grasp.scene, grasp.objects, binpack.scene, binpack.objects) == ("grasp", 1, "binpack", 3)
+  # 3 objects' bodies, and their contacts and constraint rows (10 and 48 per object) in every world's Data
+  assert binpack.sim_warp_bytes_per_env > grasp.sim_warp_bytes_per_env > 0
+  assert binpack.sim_world_bytes >= binpack.sim_warp_bytes_per_env
+  assert binpack.storage_bytes_per_env == grasp.storage_bytes_per_env  # the learner's env is the task's either way
+  assert Figures.from_json(binpack.to_json()) == binpack
+  # (in one process the resident memory's slope is not the scene's: the plan's own children measure that)
+  assert " in the bin-packing scene: 3 objects and a bin per world" in render([], binpack, NODE, "").splitlines()[0]

@@ -1,5 +1,6 @@
 """`disagg plan --from` replays saved figures into the plan, and refuses figures of another task or learner."""
 
+import dataclasses
 import json
 import re
 
@@ -90,3 +91,42 @@ def test_a_missing_or_foreign_file_is_refused(tmp_path, capsys):
   other.write_text(json.dumps({"version": 99}))
   assert main(["plan", "--from", str(other)]) == 2
   assert "figures of version 99" in capsys.readouterr().err
+
+
+def test_a_bin_packing_measurement_replays_says_its_scene_and_saves_it_back(saved, tmp_path, capsys):
+  fig, _ = saved
+  binpack = dataclasses.replace(fig, scene="binpack", objects=30, sim_bytes_per_env=7 * MB)
+  path, again = tmp_path / "binpack.json", tmp_path / "again.json"
+  path.write_text(json.dumps(binpack.to_json()))
+  assert main(["plan", "--from", str(path), "--save", str(again)]) == 0
+  assert "in the bin-packing scene: 30 objects and a bin per world" in capsys.readouterr().out.splitlines()[0]
+  written = json.loads(again.read_text())
+  assert (written["scene"], written["objects"]) == ("binpack", 30) and Figures.from_json(written) == binpack
+  assert main(["plan", "--from", str(path), "--scene", "binpack", "--objects", "30"]) == 0
+  for flags, message in ((["--scene", "grasp"], "figures of --scene binpack, not grasp"),
+                         (["--objects", "5"], "figures of --objects 30, not 5")):
+    assert main(["plan", "--from", str(path), *flags]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_figures_saved_before_the_scene_was_recorded_are_the_grasp_scenes(saved, tmp_path, capsys):
+  fig, _ = saved
+  old = tmp_path / "old.json"
+  old.write_text(json.dumps({k: v for k, v in fig.to_json().items() if k not in ("scene", "objects")}))
+  assert main(["plan", "--from", str(old)]) == 0
+  assert "in the grasp scene: one object per world" in capsys.readouterr().out
+  assert main(["plan", "--from", str(old), "--scene", "binpack"]) == 2
+  assert "figures of --scene grasp, not binpack" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, message", [
+  (["--scene", "binpack", "--objects", "0"], "--objects 0: must be >= 1"),
+  (["--scene", "binpack", "--objects", "40"], "--objects 40: at most 35 fit on the table"),
+  (["--objects", "3"], "--objects 3: applies to --scene binpack only"),
+  (["--scene", "binpack", "--task", "Disagg-Toy-Memory"], "--scene binpack: a grasp task's scene, not --task"),
+])
+def test_a_scene_that_cannot_be_built_is_refused_before_measuring(tmp_path, capsys, flags, message):
+  save = tmp_path / "fig.json"
+  assert main(["plan", "--device", "cpu", *flags, "--save", str(save)]) == 2
+  assert message in capsys.readouterr().err
+  assert not save.exists()

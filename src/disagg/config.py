@@ -281,6 +281,12 @@ class PlanCfg:
   """Task to measure (default: Disagg-Grasp-KukaAllegro-Depth, or the --from file's)."""
   resolution: str | None = None
   """Camera image size of a grasp task: 80x60, 160x120 or 320x240 (default: the task's, or the --from file's)."""
+  scene: Literal["grasp", "binpack"] | None = None
+  """What each sim world holds: 'grasp' (the task's scene, one object) or 'binpack' (`disagg binpack`'s scene:
+  --objects objects and a bin); the learner's side is the task's either way (default: grasp, or the --from
+  file's)."""
+  objects: int | None = None
+  """Objects per world of --scene binpack (default: 30, as `disagg binpack`, or the --from file's)."""
   gpus: int = 4
   """GPUs per node."""
   gpu_memory: float = 48.0

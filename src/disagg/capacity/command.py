@@ -7,9 +7,10 @@ from pathlib import Path
 
 from disagg.capacity.measure import SCHEDULE_FIELDS, measure_figures, model_key
 from disagg.capacity.plan import Figures, Node, Row, plan, render
-from disagg.config import PlanCfg, TaskSelect, resolve_device
+from disagg.config import BinpackCfg, PlanCfg, TaskSelect, resolve_device
 from disagg.rl.models import ModelCfg
 from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES
+from disagg.tasks.grasp.binpack import BinCfg, check_binpack, default_scene_task
 
 DEFAULT_TASK = TaskSelect.task
 """What `disagg plan` measures without --task."""
@@ -27,7 +28,8 @@ def load_figures(path: Path, cfg: PlanCfg) -> Figures:
     fig = Figures.from_json(json.loads(path.read_text()))
   except (json.JSONDecodeError, TypeError, ValueError) as err:
     raise ValueError(f"--from {path}: not figures this disagg plans from ({err})") from err
-  for name, asked in (("task", cfg.task), ("resolution", cfg.resolution)):
+  for name, asked in (("task", cfg.task), ("resolution", cfg.resolution), ("scene", cfg.scene),
+                      ("objects", cfg.objects)):
     if asked is not None and asked != getattr(fig, name):
       raise ValueError(f"--from {path}: figures of --{name} {getattr(fig, name)}, not {asked}")
   want = json.loads(model_key(cfg.learner.model, cfg.learner.ppo, _groups(cfg)))
@@ -45,14 +47,29 @@ def load_figures(path: Path, cfg: PlanCfg) -> Figures:
   return fig
 
 
+def sim_scene(cfg: PlanCfg, task: str, task_cfg) -> tuple[str, int]:
+  """(scene, objects per world) the sims are measured on, after refusing a scene that cannot be built."""
+  scene = cfg.scene or "grasp"
+  if scene == "grasp":
+    if cfg.objects is not None:
+      raise ValueError(f"--objects {cfg.objects}: applies to --scene binpack only (the grasp scene holds one)")
+    return scene, 1
+  if task_cfg is None:
+    raise ValueError(f"--scene binpack: a grasp task's scene, not --task {task}")
+  objects = cfg.objects if cfg.objects is not None else BinpackCfg.objects
+  check_binpack(default_scene_task(task_cfg), BinCfg(), objects)
+  return scene, objects
+
+
 def measure_here(cfg: PlanCfg) -> Figures:
 
   task = cfg.task or DEFAULT_TASK
   task_cfg = TaskSelect(task=task, resolution=cfg.resolution).resolved_task_cfg()  # checks both
+  scene, objects = sim_scene(cfg, task, task_cfg)
   resolution = task_cfg.camera.resolution if task_cfg is not None else None
   return measure_figures(task, resolution, cfg.learner.model, cfg.learner.ppo, resolve_device(cfg.device),
                          tuple(cfg.sim_envs), tuple(cfg.minibatch_envs), cfg.sim_steps, groups=_groups(cfg),
-                         sim_repeats=cfg.sim_repeats)
+                         sim_repeats=cfg.sim_repeats, scene=scene, objects=objects)
 
 
 def plan_rows(cfg: PlanCfg) -> tuple[list[Row], Figures, Node, str]:

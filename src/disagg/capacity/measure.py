@@ -32,7 +32,7 @@ from dataclasses import asdict
 
 import torch
 
-from disagg.capacity.plan import Figures
+from disagg.capacity.plan import Figures, scene_words
 from disagg.capacity.warp_bytes import simulator_warp_bytes
 from disagg.envs.spec import EnvSpec, ObsSpec, bits
 from disagg.rl.learner import default_groups
@@ -235,11 +235,15 @@ def run_learner(layout: str, spec: dict, model: dict, envs: int, device: str, ho
   return out
 
 
-def run_sim(task: str, resolution: str | None, envs: int, steps: int, warmup: int, device: str) -> dict:
+def run_sim(task: str, resolution: str | None, envs: int, steps: int, warmup: int, device: str,
+            scene: str = "grasp", objects: int = 1) -> dict:
   """This process's simulator: `envs` worlds of `task` stepped with zero actions; its memory (and its Warp
-  arrays' bytes) and speed."""
+  arrays' bytes) and speed. `scene` 'binpack': each world is the bin-packing scene of `objects` objects
+  (`disagg binpack`'s default one), not the task's one-object grasp scene."""
+  from disagg.envs import LocalEnvs
   from disagg.envs.factory import make_env_group
   from disagg.tasks import GRASP_TASKS, task_cfg
+  from disagg.tasks.grasp.binpack import make_default_scene
 
   cfg = None
   if task in GRASP_TASKS:
@@ -255,7 +259,10 @@ def run_sim(task: str, resolution: str | None, envs: int, steps: int, warmup: in
     gc.collect()
     before = resident("VmRSS")
     reset_peak()
-  group = make_env_group(task, envs, device, seed=0, task_cfg=cfg)
+  if scene == "binpack":
+    group = LocalEnvs(make_default_scene(cfg, envs, objects, device=device))
+  else:
+    group = make_env_group(task, envs, device, seed=0, task_cfg=cfg)
   group.reset()
   actions = torch.zeros(envs, group.spec.action_dim, device=device)
   for _ in range(warmup):
@@ -331,8 +338,9 @@ def send_buffer_bytes(spec: dict) -> tuple[int, float]:
 def measure_figures(task: str, resolution: str | None, model: ModelCfg, ppo: PPOCfg, device: str,
                     sim_envs: tuple[int, ...] = (4, 16, 64), minibatch_envs: tuple[int, int] = (32, 64),
                     sim_steps: int = 5, warmup: int = 2, timed: int = 2, log=None, groups=(None, None),
-                    sim_repeats: int = 3) -> Figures:
-  """Every figure the plan needs, each in a fresh process: `sim_repeats` rounds of sims at every world count
+                    sim_repeats: int = 3, scene: str = "grasp", objects: int = 1) -> Figures:
+  """Every figure the plan needs, each in a fresh process: `sim_repeats` rounds of sims (each world `scene`
+  with `objects` objects, as `run_sim` builds it) at every world count
   (a line through each round's memory, and through its Warp arrays' bytes; the medians kept) and two
   learners as configured (the mini-batch's slope and intercept; the smaller also times inference and the
   update). With the lean encoder, the mini-batches should hold two or more chunks of frames each, so the
@@ -349,9 +357,10 @@ def measure_figures(task: str, resolution: str | None, model: ModelCfg, ppo: PPO
   for repeat in range(sim_repeats):  # round by round, so a slow drift of the machine spreads over every count
     sims = []
     for n in sim_envs:
-      log(f"[plan] sim: {n} worlds of {task} on {device} (round {repeat + 1} of {sim_repeats})")
+      log(f"[plan] sim: {n} worlds of {task} ({scene_words(scene, objects)}) on {device} (round {repeat + 1} "
+          f"of {sim_repeats})")
       sims.append(in_child(dict(kind="sim", task=task, resolution=resolution, envs=n, steps=sim_steps,
-                                warmup=warmup, device=device)))
+                                warmup=warmup, device=device, scene=scene, objects=objects)))
     rounds.append(sims)
   counts = list(sim_envs)
   memory = [line(counts, [s["bytes"] for s in sims]) for sims in rounds]
@@ -376,7 +385,8 @@ def measure_figures(task: str, resolution: str | None, model: ModelCfg, ppo: PPO
   if "reserved_peak_bytes" in high:
     reserve = high["reserved_peak_bytes"] / high["peak_bytes"] - 1
   return Figures(
-    task=task, resolution=resolution or "", model=model_key(model, ppo, groups), device=_device_name(device),
+    task=task, resolution=resolution or "", scene=scene, objects=objects, model=model_key(model, ppo, groups),
+    device=_device_name(device),
     device_kind=torch.device(device).type,
     method=f"learner: {own['method']}; sim: {rounds[0][0]['method']}; sim Warp arrays: nbytes of mujoco_warp's "
            f"Model, Data and RenderContext", horizon=ppo.horizon,

@@ -27,6 +27,15 @@ from disagg.runtime.topology import TopologyCfg, backend, layout
 PLAN_VERSION = 2
 """Bumped when the figures' fields change (a saved JSON of another version is refused)."""
 MIB = 2 ** 20
+SCENE_BEFORE = {"scene": "grasp", "objects": 1}
+"""The scene of figures saved before it was recorded: only the grasp scene could be measured then."""
+
+
+def scene_words(scene: str, objects: int) -> str:
+  """The sims' scene in words."""
+  if scene == "binpack":
+    return f"the bin-packing scene: {objects} objects and a bin per world"
+  return "the grasp scene: one object per world"
 
 
 @dataclass
@@ -37,6 +46,11 @@ class Figures:
   """The task measured."""
   resolution: str = ""
   """Its camera resolution, WxH."""
+  scene: str = "grasp"
+  """What each sim world held: 'grasp' (the task's scene, one object) or 'binpack' (`disagg binpack`'s bin
+  and `objects` objects)."""
+  objects: int = 1
+  """Objects in each sim world."""
   model: str = ""
   """The learner's network and PPO horizon, as a canonical string (plans only replay onto the same one)."""
   device: str = ""
@@ -90,6 +104,7 @@ class Figures:
     version = data.get("version")
     if version != PLAN_VERSION:
       raise ValueError(f"figures of version {version}: this disagg reads version {PLAN_VERSION}; measure again")
+    data = SCENE_BEFORE | data
     names = set(cls.__dataclass_fields__)
     missing = names - set(data)
     if missing:
@@ -319,7 +334,7 @@ def render(rows: list[Row], fig: Figures, node: Node, mode: str, costs: GpuCosts
   reserve = (f"{fig.learner_reserve:.0%} measured" if fig.learner_reserve is not None else
              f"{costs.allocator_reserve:.0%} of torch's bytes (an estimate)")
   lines = [f"plan for {node.nodes} x {node.gpus} GPUs of {node.memory_bytes / 1e9:g} GB: {fig.task} at "
-           f"{fig.resolution}, {mode}",
+           f"{fig.resolution} in {scene_words(fig.scene, fig.objects)}, {mode}",
            f"figures measured on {fig.device} ({fig.method}): {where}",
            f"sim: {fig.sim_fixed_bytes / gib:.3f} GiB fixed + {fig.sim_bytes_per_env / MIB:.3f} MiB per world"
            f"{_spread(fig.sim_bytes_per_env_repeats)}{counts}; its Warp arrays {fig.sim_warp_bytes_per_env / MIB:.3f} "
