@@ -35,6 +35,11 @@ def check_teacher_task(task: str, teacher_task: str | None, path) -> None:
 
 
 def check_task(task: str) -> None:
+  from disagg.tasks import GRASP_TASKS
+  from disagg.tasks.toy import TOY_TASKS
+
+  if task in GRASP_TASKS or task in TOY_TASKS:  # ours: no need to import mjlab's registry (and mjlab.rl)
+    return
   if task not in known_tasks():
     raise ValueError(f"--task {task}: unknown; must be one of {', '.join(known_tasks())}")
 
@@ -46,8 +51,6 @@ def make_env_group(task: str, num_envs: int, device: str, seed: int, task_cfg=No
   `env_offset` is the index of its first env among all the run's envs (several simulator ranks): the
   Memory toy uses it to stay identical under any split, the grasp tasks to spread the object set over
   all the run's envs; the others take `seed + env_offset` as seed (the grasp tasks too)."""
-  from mjlab.tasks.registry import load_env_cfg
-
   from disagg.tasks import GRASP_TASKS, make_env
   from disagg.tasks.toy import TOY_TASKS
 
@@ -61,6 +64,7 @@ def make_env_group(task: str, num_envs: int, device: str, seed: int, task_cfg=No
     return LocalEnvs(make_env(task, num_envs, device=device, cfg=task_cfg, play=play, seed=seed,
                               env_offset=env_offset))
   from mjlab.envs import ManagerBasedRlEnv
+  from mjlab.tasks.registry import load_env_cfg
 
   if num_envs < 1:
     raise ValueError(f"--num-envs {num_envs}: must be >= 1")

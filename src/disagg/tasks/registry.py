@@ -5,8 +5,6 @@ from __future__ import annotations
 import copy
 from dataclasses import replace
 
-from mjlab.rl import RslRlOnPolicyRunnerCfg
-from mjlab.tasks.registry import list_tasks, register_mjlab_task
 
 from disagg.tasks.grasp import GraspEnv, GraspTaskCfg, make_env_cfg
 
@@ -47,8 +45,10 @@ def make_env(name: str, num_envs: int, device: str = "cpu", cfg: GraspTaskCfg | 
                   num_objects=num_objects, env_offset=env_offset, task=adr)
 
 
-def _rsl_rl_cfg(name: str) -> RslRlOnPolicyRunnerCfg:
+def _rsl_rl_cfg(name: str):
   """Lets mjlab's own `train` script run the state task with rsl_rl (our learner is `disagg train`)."""
+  from mjlab.rl import RslRlOnPolicyRunnerCfg
+
   cfg = RslRlOnPolicyRunnerCfg(experiment_name=name.lower())
   actor = ("proprio", "object") if GRASP_TASKS[name] == "state" else ("proprio",)
   return replace(cfg, obs_groups={"actor": actor, "critic": ("proprio", "privileged")})
@@ -56,6 +56,8 @@ def _rsl_rl_cfg(name: str) -> RslRlOnPolicyRunnerCfg:
 
 def register_with_mjlab() -> None:
   """Make the grasp tasks visible to mjlab tooling (`list_envs`, `train`, `play`)."""
+  from mjlab.tasks.registry import list_tasks, register_mjlab_task
+
   registered = set(list_tasks())
   for name in GRASP_TASKS:
     if name not in registered:
