@@ -45,6 +45,10 @@ def assert_close_params(a: dict, b: dict) -> None:
     torch.testing.assert_close(a[name].float(), b[name].float(), rtol=1e-5, atol=1e-5, msg=name)
 
 
+ONE_BATCH = ("--learner.ppo.num-minibatches", "1")
+"""The same mini-batch contents on every side of a data-parallel comparison."""
+
+
 def test_two_simulators_match_one_process_bitwise(tmp_path, one_process):
   split = disagg("train", *TOY, "--sims", "2", "--num-envs", "4", "--iterations", "3", "--log-dir", str(tmp_path / "s"))
   assert split.returncode == 0, split.stderr[-3000:]
@@ -87,11 +91,10 @@ def test_pipeline_needs_simulators_divisible_envs_and_a_normalizer_it_can_run(fl
 
 
 def test_data_parallel_matches_one_process_within_allreduce_tolerance(tmp_path, one_process):
-  one_batch = ["--learner.ppo.num-minibatches", "1"]  # the same mini-batch contents on both sides
-  dp = disagg("train", *TOY, *one_batch, "--learners", "2", "--num-envs", "4", "--iterations", "3",
+  dp = disagg("train", *TOY, *ONE_BATCH, "--learners", "2", "--num-envs", "4", "--iterations", "3",
               "--log-dir", str(tmp_path / "dp"))
   assert dp.returncode == 0, dp.stderr[-3000:]
-  assert_close_params(params(tmp_path / "dp" / "last.pt"), one_process(*one_batch))
+  assert_close_params(params(tmp_path / "dp" / "last.pt"), one_process(*ONE_BATCH))
 
 
 def test_multi_node_form_under_torchrun_matches_one_process(tmp_path, one_process):
@@ -99,8 +102,7 @@ def test_multi_node_form_under_torchrun_matches_one_process(tmp_path, one_proces
   training as one process with all the envs, within the tolerance of a floating-point all-reduce."""
   from disagg.runtime.launch import free_port
 
-  one_batch = ["--learner.ppo.num-minibatches", "1"]
-  args = [*TOY, *one_batch, "--sims", "1", "--learners", "2", "--num-envs", "4", "--iterations", "3",
+  args = [*TOY, *ONE_BATCH, "--sims", "1", "--learners", "2", "--num-envs", "4", "--iterations", "3",
           "--log-dir", str(tmp_path / "nodes")]
   port = free_port()
   nodes = [subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node-rank", str(r),
@@ -114,17 +116,7 @@ def test_multi_node_form_under_torchrun_matches_one_process(tmp_path, one_proces
       if p.poll() is None:
         p.kill()
   assert all(p.returncode == 0 for p in nodes), [err[-2000:] for _, err in outs]
-  assert_close_params(params(tmp_path / "nodes" / "last.pt"), one_process(*one_batch))
-
-
-def test_disaggregated_depth_grasp_run(tmp_path):
-  run = disagg("train", "--task", "Disagg-Grasp-KukaAllegro-Depth", "--sims", "2", "--num-envs", "8",
-               "--resolution", "80x60", "--iterations", "2", "--device", "cpu", "--log-dir", str(tmp_path),
-               "--learner.ppo.epochs", "1", "--learner.ppo.num-minibatches", "1", timeout=600)
-  assert run.returncode == 0, run.stderr[-3000:]
-  state = torch.load(tmp_path / "last.pt", weights_only=False)
-  assert state["iteration"] == 2 and state["spec"]["num_envs"] == 16
-  assert any(o["name"] == "depth" and o["dtype"] == "uint16" for o in state["spec"]["obs"])
+  assert_close_params(params(tmp_path / "nodes" / "last.pt"), one_process(*ONE_BATCH))
 
 
 def _ranks(args, world, port):

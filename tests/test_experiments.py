@@ -44,7 +44,8 @@ def test_an_impossible_split_and_a_missing_run_are_refused(tmp_path):
 
 def test_the_table2_protocol_runs_dp_and_disaggregated_tiny_runs_on_cpu(tmp_path):
   """Two `disagg train` launches of two ranks each (about 1.5 min on two cores: process start-up and the
-  simulators' build dominate, a toy task is hardly faster)."""
+  simulators' build dominate, a toy task is hardly faster). The disaggregated one is the suite's depth grasp
+  run over the wire: its uint16 depth images reach the learner."""
   done = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path)], capture_output=True,
                         text=True, timeout=600)
   assert done.returncode == 0, done.stderr[-3000:]
@@ -53,6 +54,10 @@ def test_the_table2_protocol_runs_dp_and_disaggregated_tiny_runs_on_cpu(tmp_path
   assert [r["mode"] for r in rows] == ["dp", "disagg"] and all(len(r["adr_inc"]) == 1 for r in rows)
   for mode in ("dp", "disagg"):
     assert (tmp_path / "80x60" / mode / "seed0" / "last.pt").is_file()
+  state = torch.load(tmp_path / "80x60" / "disagg" / "seed0" / "last.pt", weights_only=False)
+  assert state["iteration"] == 1 and state["spec"]["num_envs"] == 4
+  assert any(o["name"] == "depth" and o["dtype"] == "uint16" and tuple(o["shape"]) == (1, 60, 80)
+             for o in state["spec"]["obs"]), state["spec"]
 
 
 def test_the_capacity_protocol_prints_table1_from_saved_figures(tmp_path, capsys):
