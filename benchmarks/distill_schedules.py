@@ -50,6 +50,10 @@ def scripted_toy_teacher(path: Path) -> Path:
   return scripted_teacher(path)
 
 
+def fmt(row: dict) -> str:
+  return " ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items())
+
+
 def run(schedule: str, args, teacher_path: Path, device: str) -> list[dict]:
   flags = ["--task", args.task, "--teacher", str(teacher_path), "--num-envs", str(args.envs), "--device", device,
            "--distill.schedule", schedule, "--distill.horizon", str(args.horizon), *args.extra]
@@ -82,9 +86,11 @@ def run(schedule: str, args, teacher_path: Path, device: str) -> list[dict]:
     if args.task == TOY and (len(rows) + 1) % args.eval_every == 0:
       row["student_return"] = toy_return(distiller.student)
     rows.append(row)
+    print(schedule, fmt(row), flush=True)  # as it goes: a grasp smoke run takes minutes per iteration on a CPU
   peak = (torch.cuda.max_memory_allocated() - before) if device.startswith("cuda") else resident("VmHWM") - before
   rows[-1]["peak_mib"] = peak / 2 ** 20
   rows[-1]["wall_s"] = time.perf_counter() - start
+  print(schedule, fmt({k: rows[-1][k] for k in ("env_steps", "peak_mib", "wall_s")}), flush=True)
   if hasattr(envs, "close"):
     envs.close()
   return rows
@@ -99,15 +105,14 @@ def main() -> None:
   parser.add_argument("--horizon", type=int, default=8)
   parser.add_argument("--eval-every", type=int, default=5, help="iterations between toy return evaluations")
   parser.add_argument("--device", default="cpu")
+  parser.add_argument("--schedules", nargs="+", default=["step", "buffer"], choices=["step", "buffer"],
+                      help="which to run, in this order (one per process makes the CPU peak RSS comparable)")
   parser.add_argument("extra", nargs="*", help="more `disagg distill` flags, after --")
   args = parser.parse_args()
   with tempfile.TemporaryDirectory() as tmp:
     teacher = args.teacher or scripted_toy_teacher(Path(tmp) / "teacher.pt")
-    for schedule in ("step", "buffer"):
-      rows = run(schedule, args, teacher, args.device)
-      for row in rows:
-        print(schedule, " ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()),
-              flush=True)
+    for schedule in args.schedules:
+      run(schedule, args, teacher, args.device)
 
 
 if __name__ == "__main__":
