@@ -67,7 +67,8 @@ def teacher(args, kind: str, seed: int) -> Path:
 
 def student(args, kind: str, seed: int, teacher_path: Path) -> None:
   task = TOY if args.smoke else STUDENT_TASK
-  flags = ["--distill.horizon", "8", "--distill.seq-len", "8", "--distill.num-minibatches", "1"] if args.smoke else \
+  flags = ["--distill.schedule", "buffer", "--distill.horizon", "8", "--distill.seq-len", "8",
+           "--distill.num-minibatches", "1"] if args.smoke else \
     [*args.resolution_flags, *args.extra_distill]
   _run([sys.executable, "-m", "disagg.cli", "distill", "--task", task, "--teacher", str(teacher_path), *flags,
         "--seed", str(seed), "--iterations", str(args.iterations), "--num-envs", str(args.num_envs), "--device",

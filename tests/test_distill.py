@@ -24,8 +24,8 @@ BLIND_RETURN = -6.2
 TINY = ["--distill.student.encoder", "cnn", "--distill.student.model.actor-rnn-hidden", "16",
         "--distill.student.model.actor-rnn-layers", "1", "--distill.student.model.actor-mlp", "16",
         "--distill.student.model.conv-channels", "4", "8", "--distill.student.aux-mlp", "16",
-        "--distill.num-minibatches", "1"]
-"""A grasp student small enough for a CPU test."""
+        "--distill.schedule", "buffer", "--distill.num-minibatches", "1"]
+"""A grasp student small enough for a CPU test (the buffer schedule: its one mini-batch is the cheapest)."""
 TOY_STUDENT = {k: v for k, v in TOY_MODEL.items() if not k.startswith("critic_")}
 """The toys' network as a student's (it has no critic)."""
 
@@ -68,7 +68,8 @@ def test_toy_student_reaches_its_teachers_return_and_learns_the_object_position(
   log_dir = tmp_path / "run"
   code = main(["distill", "--task", TOY, "--teacher", str(teacher), "--device", "cpu", "--num-envs", "32",
                "--iterations", "60", "--log-dir", str(log_dir), "--distill.learning-rate", "3e-3",
-               "--distill.epochs", "2", "--distill.horizon", "8", "--distill.seq-len", "8",
+               "--distill.schedule", "buffer", "--distill.epochs", "2", "--distill.horizon", "8",
+               "--distill.seq-len", "8",
                "--distill.warmup-iterations", "2", "--distill.mix-iterations", "4"])
   assert code == 0
   student = load_student(log_dir / "last.pt", "cpu")
@@ -93,8 +94,8 @@ def test_toy_student_reaches_its_teachers_return_and_learns_the_object_position(
 
 
 def _distiller(teacher: Path, seed: int = 7) -> Distiller:
-  cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=ModelCfg(**TOY_STUDENT), aux_mlp=(16,)), horizon=8, seq_len=4,
-                     num_minibatches=2, learning_rate=1e-3, warmup_iterations=1, mix_iterations=2)
+  cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=ModelCfg(**TOY_STUDENT), aux_mlp=(16,)), schedule="buffer",
+                     horizon=8, seq_len=4, num_minibatches=2, learning_rate=1e-3, warmup_iterations=1, mix_iterations=2)
   return Distiller(PixelReachDistillEnvs(16, seed=3), cfg, load_teacher(teacher, "cpu"), "cpu", TOY, seed=seed)
 
 
@@ -121,7 +122,7 @@ def test_ctrl_c_saves_a_student_checkpoint_that_resumes(tmp_path, ctrl_c_then_re
   teacher, log_dir = scripted_teacher(tmp_path / "teacher.pt"), tmp_path / "interrupted"
   cmd = [sys.executable, "-m", "disagg.cli", "distill", "--task", TOY, "--teacher", str(teacher), "--device", "cpu",
          "--num-envs", "8", "--iterations", "100000", "--log-dir", str(log_dir), "--distill.save-interval", "1",
-         "--distill.num-minibatches", "1"]
+         "--distill.schedule", "buffer", "--distill.num-minibatches", "1"]
   assert ctrl_c_then_resume(cmd, log_dir)["kind"] == "student"
 
 
@@ -175,7 +176,8 @@ def test_bad_input_is_refused_before_anything_is_written(tmp_path, capsys):
   err = _refused(capsys, tmp_path, "--teacher", str(teacher), "--distill.student.image-size", "80x60")
   assert "--distill.student.image-size 80x60: the cameras render 16x16" in err
   student = tmp_path / "student.pt"
-  Distiller(PixelReachDistillEnvs(4), DistillerCfg(student=StudentCfg(encoder="cnn", model=ModelCfg(**TOY_STUDENT)), num_minibatches=1),
+  Distiller(PixelReachDistillEnvs(4), DistillerCfg(student=StudentCfg(encoder="cnn", model=ModelCfg(**TOY_STUDENT)),
+                                                  schedule="buffer", num_minibatches=1),
             load_teacher(teacher, "cpu"), "cpu", TOY).save(student)
   err = _refused(capsys, tmp_path, "--teacher", str(student))
   assert "a student checkpoint" in err
@@ -259,7 +261,7 @@ def test_data_parallel_distillation_on_the_toy(tmp_path):
   log_dir = tmp_path / "dp"
   run = subprocess.run([sys.executable, "-m", "disagg.cli", "distill", "--task", TOY, "--teacher", str(teacher),
                         "--device", "cpu", "--learners", "2", "--num-envs", "8", "--iterations", "2", "--log-dir",
-                        str(log_dir), "--distill.horizon", "8", "--distill.seq-len", "8"],
+                        str(log_dir), "--distill.schedule", "buffer", "--distill.horizon", "8", "--distill.seq-len", "8"],
                        capture_output=True, text=True, timeout=600)
   assert run.returncode == 0, run.stderr[-3000:]
   assert scalars(log_dir, "perf/env_steps") == [128.0, 256.0]  # 8 steps x 16 envs of both learners

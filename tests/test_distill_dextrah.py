@@ -82,8 +82,8 @@ def test_pretrained_loads_a_local_torchvision_state_dict_and_refuses_others(tmp_
         t.copy_(torch.randn_like(t))
   path = tmp_path / "resnet18.pth"
   torch.save({**source.state_dict(), "fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000)}, path)
-  cfg = DistillerCfg(student=StudentCfg(model=SMALL, aux_mlp=(16,), pretrained=path), num_minibatches=1, horizon=2,
-                     seq_len=2)
+  cfg = DistillerCfg(student=StudentCfg(model=SMALL, aux_mlp=(16,), pretrained=path), schedule="buffer",
+                     num_minibatches=1, horizon=2, seq_len=2)
   distiller = Distiller(PixelReachDistillEnvs(2), cfg, teacher, "cpu", TOY)
   loaded = distiller.student.encoders["stereo_rgb"].resnet18.state_dict()
   for k, v in source.state_dict().items():
@@ -160,8 +160,8 @@ def test_augmentation_is_seeded_per_env_and_drawn_at_episode_starts():
 
 
 def test_the_student_sees_augmented_frames_in_training_only(teacher):
-  cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=ModelCfg(**TOY_STUDENT), aux_mlp=(16,)), horizon=2,
-                     seq_len=2, num_minibatches=1)
+  cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=ModelCfg(**TOY_STUDENT), aux_mlp=(16,)), schedule="buffer",
+                     horizon=2, seq_len=2, num_minibatches=1)
   distiller = Distiller(PixelReachDistillEnvs(4, seed=2), cfg, teacher, "cpu", TOY)
   first = distiller.obs["stereo_rgb"].clone()
   distiller.rollout()
@@ -188,8 +188,8 @@ def test_every_unused_student_field_is_refused_by_name():
 def test_obs_norm_warm_start_is_honoured(teacher):
   for warm in (False, True):
     model = ModelCfg(**TOY_STUDENT, obs_norm_warm_start=warm)
-    cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=model, aux_mlp=(16,)), horizon=2, seq_len=2,
-                       num_minibatches=1)
+    cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=model, aux_mlp=(16,)), schedule="buffer",
+                       horizon=2, seq_len=2, num_minibatches=1)
     distiller = Distiller(PixelReachDistillEnvs(4), cfg, teacher, "cpu", TOY)
     assert distiller.student.norms["proprio"].count.item() == (4.0 if warm else 0.0)
 
@@ -199,8 +199,8 @@ def test_a_bf16_student_exports_in_float32_checked_on_its_recorded_rollout(tmp_p
   from disagg.rl.student import load_student
 
   model = ModelCfg(**TOY_STUDENT, bf16_encoder=True)
-  cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=model, aux_mlp=(16,)), horizon=8, seq_len=8,
-                     num_minibatches=1)
+  cfg = DistillerCfg(student=StudentCfg(encoder="cnn", model=model, aux_mlp=(16,)), schedule="buffer",
+                     horizon=8, seq_len=8, num_minibatches=1)
   distiller = Distiller(PixelReachDistillEnvs(4, seed=1), cfg, teacher, "cpu", TOY)
   distiller.iterate()
   distiller.save(tmp_path / "student.pt")

@@ -8,7 +8,7 @@ two drives an episode is drawn when it begins: the teacher with probability p, 1
 go into the buffer, beside the student's uint8 observations. The student's image groups are augmented
 (`augment.py`) before it sees them. Two update schedules:
 
-- `step` (DextrAH-RGB's): an Adam step at every env step on that step's loss, 1-step BPTT (the LSTM state is
+- `step` (DextrAH-RGB's, the default): an Adam step at every env step on that step's loss, 1-step BPTT (the LSTM state is
   detached after each step), no buffer;
 - `buffer` (ours): after H steps, epochs of mini-batches of whole env histories are replayed with the
   student's LSTM from the stored states (truncated BPTT over `seq_len`).
@@ -56,9 +56,10 @@ class DistillerCfg:
   """The student network (--distill.student.encoder cnn, its sizes, groups, aux head)."""
   augment: AugmentCfg = field(default_factory=AugmentCfg)
   """The student's image augmentation (DextrAH-RGB's list; training only)."""
-  schedule: Literal["step", "buffer"] = "buffer"
-  """Updates: `step` (DextrAH-RGB's): an Adam step every env step, 1-step BPTT, no buffer; `buffer` (ours):
-  epochs of mini-batches over each H-step rollout, `seq_len`-step BPTT."""
+  schedule: Literal["step", "buffer"] = "step"
+  """Updates: `step` (DextrAH-RGB's; it measured better, docs/distillation.md): an Adam step every env step,
+  1-step BPTT, no buffer; `buffer` (ours): epochs of mini-batches over each H-step rollout, `seq_len`-step
+  BPTT."""
   loss: Literal["dextrah", "squared"] = "dextrah"
   """Action loss: DextrAH-RGB's per-step norms (precision-weighted L2 norm of the mean difference, L2 norm of
   the sigma difference), or ours (mean squared errors of the means and of the log-sigmas)."""
