@@ -116,6 +116,10 @@ def test_resume_is_bitwise_identical_to_an_uninterrupted_run(tmp_path):
     resumed.iterate()
   for (name, a), b in zip(straight.student.state_dict().items(), resumed.student.state_dict().values()):
     assert torch.equal(a, b), name
+  other = Distiller(PixelReachDistillEnvs(16, seed=3), DistillerCfg(student=straight.cfg.student),
+                    load_teacher(teacher, "cpu"), "cpu", TOY)
+  with pytest.raises(ValueError, match="trained with --distill.schedule buffer; this run has --distill.schedule step"):
+    other.load(tmp_path / "ckpt.pt")  # the default changed: a resume never switches the schedule silently
 
 
 def test_ctrl_c_saves_a_student_checkpoint_that_resumes(tmp_path, ctrl_c_then_resume):

@@ -392,6 +392,11 @@ class Distiller:
 
   def load(self, path: Path) -> None:
     state = read_resume(path, self.envs.spec, versions=(CHECKPOINT_VERSION,), kind=STUDENT_KIND)
+    # The default schedule changed from buffer to step: a resumed run must not switch it silently.
+    saved = state["config"].get("schedule", "buffer")
+    if saved != self.cfg.schedule:
+      raise ValueError(f"--resume {path}: the checkpoint was trained with --distill.schedule {saved}; this run has "
+                       f"--distill.schedule {self.cfg.schedule} (pass --distill.schedule {saved} to resume it)")
     self.student.load_state_dict(state["student"])
     self.optimizer.load_state_dict(state["optimizer"])
     self.iteration = restore_rng(state, self.generator, self.shuffle_generator)
