@@ -128,7 +128,7 @@ def main() -> None:
     sys.exit(f"grasp_learning: the run wrote no scalars (exit {code})")
   iterations = len(scalars.get("perf/env_steps_per_s", []))
   rate = [v for _, v in scalars.get("perf/env_steps_per_s", [])][1:]
-  print(f"\n{TASKS[args.task]}" + (f" {args.resolution}" if args.task == "depth" else "") + ", palm actions, {args.sims} sims x {args.num_envs} envs, {args.objects} objects, on {args.device} "
+  print(f"\n{TASKS[args.task]}" + (f" {args.resolution}" if args.task == "depth" else "") + f", palm actions, {args.sims} sims x {args.num_envs} envs, {args.objects} objects, on {args.device} "
         f"({os.cpu_count()} cores), seed {args.seed}, "
         f"{iterations} iterations in {(time.perf_counter() - start) / 60:.1f} min"
         + (f", {sum(rate) / len(rate):.0f} env-steps/s" if rate else "") + f", train exit {code}")
