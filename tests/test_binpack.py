@@ -17,8 +17,10 @@ SMALL = ["--task", STATE, "--device", "cpu", "--resolution", "80x60"]  # the vid
 @pytest.fixture(scope="module")
 def oracle_run(tmp_path_factory):
   out = tmp_path_factory.mktemp("binpack")
+  # 7 s per attempt instead of 10 (DextrAH's episode): the oracle hands over within it, and the world it
+  # does not grasp gives up sooner (a quarter fewer steps for the suite's budget)
   code = main(["binpack", *SMALL, "--actions", "oracle", "--num-envs", "2", "--objects", "3", "--attempts", "2",
-               "--out", str(out)])
+               "--machine.attempt-s", "7", "--out", str(out)])
   return code, out, json.loads((out / "results.json").read_text())
 
 
