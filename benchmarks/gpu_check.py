@@ -50,6 +50,8 @@ class Sizes:
   """Timed steps per simulator point."""
   memory_envs: int = 1024
   """Envs whose storage the learner part holds (the mini-batch is a quarter of them)."""
+  memory_layouts: tuple[tuple[str, bool], ...] = (("ours", True), ("ours", False), ("peers", False))
+  """(layout, lean) of each learner-memory row: ours lean, ours with kept activations, the peers'."""
   train_envs: int = 1024
   """Envs of the timed training run."""
   train_seconds: float = 180.0
@@ -67,7 +69,8 @@ class Sizes:
 
 
 FULL = Sizes()
-QUICK = Sizes(resolution="80x60", sim_envs=(4,), sim_steps=3, memory_envs=4, train_envs=4, train_seconds=0.0,
+QUICK = Sizes(resolution="80x60", sim_envs=(4,), sim_steps=3, memory_envs=4,
+              memory_layouts=(("ours", True), ("peers", False)), train_envs=4, train_seconds=0.0,
               train_save_interval=2, disagg_envs=4, disagg_iterations=2, timeout_s=300.0,
               model_flags=("--learner.model.actor-rnn-hidden", "32", "--learner.model.critic-rnn-hidden", "32",
                            "--learner.model.actor-mlp", "32", "--learner.model.critic-mlp", "32"))
@@ -135,7 +138,7 @@ def memory_part(device: str, sizes: Sizes) -> list[tuple[str, str]]:
   from learner_memory import measure
 
   rows = []
-  for layout, lean in (("ours", True), ("ours", False), ("peers", False)):
+  for layout, lean in sizes.memory_layouts:
     name = f"learner {layout}" + (" lean" if lean else "")
     try:
       r = measure(sizes.resolution, sizes.memory_envs, lean, device=device, layout=layout)
