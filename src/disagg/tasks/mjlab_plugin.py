@@ -42,5 +42,5 @@ class _RegisterAfterImport(importlib.abc.MetaPathFinder):
 
 if REGISTRY in sys.modules:
   _register()
-elif not any(isinstance(finder, _RegisterAfterImport) for finder in sys.meta_path):
+else:  # a module runs once per process: one finder
   sys.meta_path.insert(0, _RegisterAfterImport())
