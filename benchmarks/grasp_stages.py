@@ -62,9 +62,13 @@ def measure(args: argparse.Namespace) -> dict:
   terms = env.reward_manager.active_terms
   phase_reward = torch.zeros(len(PHASES), len(terms), device=device)  # summed weighted reward per step
   phase_steps = torch.zeros(len(PHASES), device=device)
+  noise = torch.Generator(device=device).manual_seed(args.seed)
   obs = envs.reset()
   for step in tqdm(range(envs.spec.episode_length), desc="grasp stages", unit="step"):
-    batch = envs.step(actor(obs))
+    action = actor(obs)
+    if args.action_noise > 0:  # PPO's exploration around this mean: N(action, std), clipped by the action box
+      action = action + args.action_noise * torch.randn(action.shape, generator=noise, device=action.device)
+    batch = envs.step(action)
     actor.observe(batch)
     obs = batch.obs
     d_hand = mdp._hand_distance(env)  # [N] after the step (for a world just reset: its new episode's: masked)
@@ -92,7 +96,8 @@ def measure(args: argparse.Namespace) -> dict:
     live &= ~batch.done
     if not bool(live.any()):
       break
-  return {"source": f"policy {cfg.checkpoint}" if cfg.checkpoint else f"{cfg.actions} actions", "episodes": n,
+  source = f"policy {cfg.checkpoint}" if cfg.checkpoint else f"{cfg.actions} actions"
+  return {"source": source + (f" + N(0, {args.action_noise}^2) noise" if args.action_noise > 0 else ""), "episodes": n,
           "adr": args.adr, **{s: float(reached[s].float().mean()) for s in STAGES},
           "closest_hand_m": float(closest.median()), "highest_lift_m": float(highest.median()),
           "phases": {p: {"share": float(phase_steps[k] / phase_steps.sum()),
@@ -109,6 +114,8 @@ def main() -> None:
   parser.add_argument("--num-envs", type=int, default=16, help="worlds, one episode each")
   parser.add_argument("--objects", type=int, default=None, help="procedural objects (a checkpoint's is taken)")
   parser.add_argument("--adr", default="0", help="randomization ranges: an ADR progress in [0, 1] or 'terminal'")
+  parser.add_argument("--action-noise", type=float, default=0.0,
+                      help="std of Gaussian noise added to every action (a policy's exploration around its mean)")
   parser.add_argument("--reach-m", type=float, default=0.1)
   parser.add_argument("--contact-n", type=float, default=1.0)
   parser.add_argument("--lift-m", type=float, default=0.05)
@@ -118,6 +125,8 @@ def main() -> None:
   args = parser.parse_args()
   if args.num_envs < 1:
     parser.error(f"--num-envs {args.num_envs}: must be >= 1")
+  if not args.action_noise >= 0:
+    parser.error(f"--action-noise {args.action_noise}: must be >= 0 (0: the actions as they are)")
   r = measure(args)
   print(f"\n{r['source']}, {r['episodes']} episodes at ADR {r['adr']}: "
         + ", ".join(f"{s} {r[s]:.2f}" for s in STAGES)
