@@ -84,3 +84,32 @@ def test_a_blown_up_world_is_counted_in_the_training_logs_and_training_goes_on(t
   for tag in ("loss/policy", "loss/value", "entropy"):
     assert all(math.isfinite(e.value) for e in events.Scalars(tag)), tag
   assert all(torch.isfinite(p).all() for p in learner.policy.parameters())
+
+
+def test_spread_episodes_start_each_env_at_its_own_step_and_time_them_out_in_turn():
+  """Training starts the envs' first episodes at random points (rsl_rl's init_at_random_ep_len): the envs whose
+  clock starts within k steps of the end time out in the first k steps, the others do not; the same seed gives
+  the same clocks; without it every env starts at 0 and none ends."""
+  n, k = 16, 40
+  spread = make_env_group("Mjlab-Cartpole-Swingup", n, "cpu", seed=3, spread_episodes=True)
+  length = spread.spec.episode_length
+  start = spread.env.episode_length_buf.clone()
+  assert start.min() >= 0 and start.max() < length and len(set(start.tolist())) > n // 2
+  again = make_env_group("Mjlab-Cartpole-Swingup", n, "cpu", seed=3, spread_episodes=True)
+  assert torch.equal(again.env.episode_length_buf, start)
+  plain = make_env_group("Mjlab-Cartpole-Swingup", n, "cpu", seed=3)
+  assert (plain.env.episode_length_buf == 0).all()
+  ended = torch.zeros(n, dtype=torch.bool)
+  plain_ended = torch.zeros(n, dtype=torch.bool)
+  for _ in range(k):
+    ended |= spread.step(torch.zeros(n, spread.spec.action_dim)).done
+    plain_ended |= plain.step(torch.zeros(n, plain.spec.action_dim)).done
+  assert torch.equal(ended, start >= length - k), (start.tolist(), length)
+  assert not plain_ended.any()
+
+
+def test_spread_episode_clocks_do_not_depend_on_the_split_over_simulators():
+  whole = make_env_group("Mjlab-Cartpole-Swingup", 8, "cpu", seed=5, spread_episodes=True)
+  parts = [make_env_group("Mjlab-Cartpole-Swingup", 4, "cpu", seed=5, env_offset=o, spread_episodes=True)
+           for o in (0, 4)]
+  assert torch.equal(whole.env.episode_length_buf, torch.cat([p.env.episode_length_buf for p in parts]))

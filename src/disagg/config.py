@@ -215,6 +215,10 @@ class TrainCfg(RunCfg):
 
   learner: LearnerCfg = field(default_factory=LearnerCfg)
   """PPO, network sizes, observation groups, checkpoint interval."""
+  spread_episodes: bool = True
+  """Start the envs' first episodes at random points of their length (rsl_rl's `init_at_random_ep_len`, as
+  mjlab's and Isaac Lab's train scripts): else they all time out at the same step, each rollout holds one
+  slice of the episode, and the policy forgets the episode's start between the resets."""
 
   def resolved_learner_cfg(self) -> LearnerCfg:
     """--learner with the task's own network defaults (the toys' small ones) in every --learner.model field
@@ -235,6 +239,8 @@ class DistillCfg(RunCfg):
   log_dir: Path = Path("runs/distill")
   """Folder for TensorBoard events and student checkpoints (model_<iteration>.pt, last.pt)."""
   hold_s: ClassVar[float] = EVAL_HOLD_S
+  spread_episodes: ClassVar[bool] = False
+  """Every distillation episode starts at its reset (DextrAH's)."""
   distill: DistillerCfg = field(default_factory=DistillerCfg)
   """The schedule, the losses and the student network (--distill.student.encoder resnet18, ...)."""
 

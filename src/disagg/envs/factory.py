@@ -45,24 +45,36 @@ def check_task(task: str) -> None:
 
 
 def make_env_group(task: str, num_envs: int, device: str, seed: int, task_cfg=None, play: bool = False,
-                   env_offset: int = 0):
+                   env_offset: int = 0, spread_episodes: bool = False):
   """An env group (`spec`, `reset()`, `step()`) for `task` with `num_envs` envs on `device`.
 
   `env_offset` is the index of its first env among all the run's envs (several simulator ranks): the
   Memory toy uses it to stay identical under any split, the grasp tasks to spread the object set over
-  all the run's envs; the others take `seed + env_offset` as seed (the grasp tasks too)."""
+  all the run's envs; the others take `seed + env_offset` as seed (the grasp tasks too).
+  `spread_episodes` starts the envs' first episodes at random points of their length (`LocalEnvs.spread_episodes`:
+  the mjlab tasks, ours and mjlab's own; the toys' short episodes start at their reset)."""
   from disagg.tasks import GRASP_TASKS, make_env
   from disagg.tasks.toy import TOY_TASKS
 
   check_task(task)
+  run_seed = seed
   if task == "Disagg-Toy-Memory":
     return TOY_TASKS[task](num_envs, device=device, seed=seed, env_offset=env_offset)
   seed = seed + env_offset
   if task in TOY_TASKS:
     return TOY_TASKS[task](num_envs, device=device, seed=seed)
   if task in GRASP_TASKS:
-    return LocalEnvs(make_env(task, num_envs, device=device, cfg=task_cfg, play=play, seed=seed,
-                              env_offset=env_offset))
+    group = LocalEnvs(make_env(task, num_envs, device=device, cfg=task_cfg, play=play, seed=seed,
+                               env_offset=env_offset))
+  else:
+    group = _mjlab_env_group(task, num_envs, device, seed, play)
+  if spread_episodes:
+    group.spread_episodes(run_seed, env_offset)
+  return group
+
+
+def _mjlab_env_group(task: str, num_envs: int, device: str, seed: int, play: bool) -> LocalEnvs:
+  """One of mjlab's own registered tasks."""
   from mjlab.envs import ManagerBasedRlEnv
   from mjlab.tasks.registry import load_env_cfg
 

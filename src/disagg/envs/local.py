@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from mjlab.utils.nan_guard import NanGuard
 
@@ -67,6 +68,16 @@ class LocalEnvs(EnvGroup):
 
   def reset(self) -> dict[str, torch.Tensor]:
     return self._last_obs
+
+  def spread_episodes(self, seed: int, env_offset: int = 0) -> None:
+    """Move each env's episode clock to a random step in [0, episode length) (rsl_rl's `init_at_random_ep_len`,
+    which mjlab's and Isaac Lab's train scripts set): the envs then time out at different steps instead of
+    all at once, so every rollout holds every part of the episode. Env i's step is drawn from (`seed`,
+    `env_offset` + i), so a run's clocks do not depend on how its envs are split over simulators. Only the
+    clock moves; each env stays in its reset state, and its first episode is the shorter."""
+    length = int(math.ceil(self.env.max_episode_length))
+    start = [np.random.default_rng((seed, env_offset + i)).integers(length) for i in range(self.env.num_envs)]
+    self.env.episode_length_buf[:] = torch.tensor(start, device=self.device)
 
   def step(self, actions: torch.Tensor) -> StepBatch:
     obs, reward, terminated, truncated, extras = self.env.step(actions)

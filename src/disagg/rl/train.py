@@ -74,7 +74,8 @@ def run_train(cfg: TrainCfg, envs=None, device: str | None = None, collective=No
   started = time.perf_counter()
   device = device or resolve_device(cfg.device)
   if envs is None:
-    envs = make_env_group(cfg.task, cfg.num_envs, device, cfg.seed, task_cfg=task_cfg)
+    envs = make_env_group(cfg.task, cfg.num_envs, device, cfg.seed, task_cfg=task_cfg,
+                          spread_episodes=cfg.spread_episodes)
   learner = Learner(envs, cfg.resolved_learner_cfg(), device, seed=cfg.seed, collective=collective,
                     env_offset=env_offset, total_envs=total_envs, task=cfg.task,
                     task_cfg=asdict(task_cfg) if task_cfg is not None else None)

@@ -123,7 +123,8 @@ def run_rank(cfg) -> int:
       global_sim = here.learner_index * topo.sims + here.sim_index
       part = n // topo.pipeline  # one env group per pipeline phase, consecutive envs
       groups = [make_env_group(cfg.task, part, here.device, cfg.seed, task_cfg=task_cfg,
-                               env_offset=global_sim * n + p * part) for p in range(topo.pipeline)]
+                               env_offset=global_sim * n + p * part, spread_episodes=cfg.spread_episodes)
+                for p in range(topo.pipeline)]
       run_sim(groups, here.learner_rank, comm_device, pairs[here.learner_rank], topo.idle_timeout)
       return 0
     per_learner = n * topo.sims if topo.sims > 0 else n
@@ -132,7 +133,8 @@ def run_rank(cfg) -> int:
       envs = RemoteEnvs(here.sim_ranks, here.device, comm_device, topo.step_timeout, phases=topo.pipeline,
                         start_timeout=topo.start_timeout, required=required, groups=pairs, heartbeat=heartbeat)
     else:
-      envs = make_env_group(cfg.task, n, here.device, cfg.seed, task_cfg=task_cfg, env_offset=here.learner_index * n)
+      envs = make_env_group(cfg.task, n, here.device, cfg.seed, task_cfg=task_cfg, env_offset=here.learner_index * n,
+                            spread_episodes=cfg.spread_episodes)
     collective = None
     if topo.learners > 1:
       collective = Collective(learner_group, comm_device, here.learner_ranks, topo.step_timeout, topo.start_timeout)
