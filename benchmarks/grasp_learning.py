@@ -21,6 +21,7 @@ Whatever it shows is the figure: nothing here is tuned to make it look good.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import subprocess
@@ -38,6 +39,7 @@ def train(args: argparse.Namespace, log_dir: Path) -> int:
   cmd = [sys.executable, "-m", "disagg.cli", "train", "--task", TASKS[args.task], "--action", "palm", "--device", args.device,
          "--num-envs", str(args.num_envs), "--sims", str(args.sims), "--iterations", str(args.iterations),
          "--seed", str(args.seed), "--log-dir", str(log_dir), "--env.objects.num-objects", str(args.objects),
+         "--learner.model.init-log-std", repr(math.log(args.init_std)),
          "--learner.model.actor-rnn-hidden", "0", "--learner.model.critic-rnn-hidden", "0",
          "--learner.model.actor-mlp", *map(str, args.actor_mlp), "--learner.model.critic-mlp",
          *map(str, args.critic_mlp)]
@@ -103,7 +105,11 @@ def main() -> None:
   parser.add_argument("--resolution", default="80x60", help="the depth teacher's image size (WxH)")
   parser.add_argument("--num-envs", type=int, default=128, help="parallel envs per sim (as many as the machine allows)")
   parser.add_argument("--sims", type=int, default=2, help="simulator ranks beside the learner (0: colocated)")
-  parser.add_argument("--objects", type=int, default=10, help="object subset: the first K procedural objects")
+  parser.add_argument("--objects", type=int, default=1,
+                      help="object subset: the first K procedural objects (1: the 9.1 cm cuboid)")
+  parser.add_argument("--init-std", type=float, default=0.15,
+                      help="the policy's initial action std (the largest at which the scripted grasp still lifts "
+                           "through the same actions: benchmarks/grasp_stages.py --action-noise; DextrAH's is 1)")
   parser.add_argument("--actor-mlp", type=int, nargs="+", default=[256, 256, 128], help="actor MLP (no LSTM: sized for a CPU)")
   parser.add_argument("--critic-mlp", type=int, nargs="+", default=[512, 256], help="critic MLP (no LSTM)")
   parser.add_argument("--resume", action="store_true", help="go on from the log folder's last.pt")
@@ -117,13 +123,15 @@ def main() -> None:
   parser.add_argument("--every", type=int, default=5, help="print every N-th iteration")
   parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more `disagg train` flags (last)")
   args = parser.parse_args()
+  if not args.init_std > 0:
+    parser.error(f"--init-std {args.init_std}: must be > 0")
   if args.num_envs < 1 or args.minutes <= 0 or args.every < 1 or args.objects < 1 or args.sims < 0:
     parser.error("--num-envs, --objects and --every must be >= 1, --sims >= 0 and --minutes > 0")
   from disagg.eval.logs import read_scalars
 
   start = time.perf_counter()
   code = train(args, args.out / "run")
-  scalars = read_scalars(args.out / "run")
+  scalars = read_scalars(args.out / "run") if (args.out / "run").is_dir() else {}
   if not scalars:
     sys.exit(f"grasp_learning: the run wrote no scalars (exit {code})")
   iterations = len(scalars.get("perf/env_steps_per_s", []))
