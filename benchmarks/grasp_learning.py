@@ -1,14 +1,18 @@
 """Does PPO learn the grasp task? A State-teacher run at ADR level 0, sized for a 2-core CPU.
 
 The protocol: `disagg train` of the State teacher (object pose, one-hot, scale) with palm actions, the
-task's defaults (ADR on, so level 0: no randomization), the simulator on `--sims` ranks of their own (the
-sims step while the learner infers, so both cores work), MLP actor and critic instead of the paper's
-2x1024 LSTM (whose update alone ran at 26 env-steps/s here), and an object subset (`--objects`, the first
-K of the procedural set). It runs for a wall-time budget, stops with Ctrl-C as a user would (it
-checkpoints), and can go on in later parts (`--resume`: from the log folder's last.pt, the curve stays
-whole). It then reads the TensorBoard scalars back and prints, per iteration, the mean of every reward
-term, the episode return and the success rates, as a table (table.md), a PNG plot (learning.png), and
-plays the final policy (`disagg play --checkpoint`: OUT/play/frames.png and video.mp4).
+task's defaults (ADR on, so level 0: no randomization; the envs' first episodes spread over their length),
+the simulator on `--sims` ranks of their own (the sims step while the learner infers, so both cores work),
+MLP actor and critic instead of the paper's 2x1024 LSTM (whose update alone ran at 26 env-steps/s here),
+an object subset (`--objects`, the first K of the procedural set; 1: the 9.1 cm cuboid), and an initial
+action std of 0.15 (`--init-std`; DextrAH's is 1): the scripted grasp, run through the same actions with
+that much Gaussian noise added, still lifts (`benchmarks/grasp_stages.py --action-noise`: success 0.25 at
+0.15, none at 0.37 or 1), so the lift's reward is there to be found. It runs for a wall-time budget, stops
+with Ctrl-C as a user would (it checkpoints), and can go on in later parts (`--resume`: from the log
+folder's last.pt, the curve stays whole). It then reads the TensorBoard scalars back and prints, per
+iteration, the mean of every reward term, the episode return and the success rates, as a table
+(table.md), a PNG plot (learning.png), and plays the final policy (`disagg play --checkpoint`:
+OUT/play/frames.png and video.mp4).
 `--task depth` runs the paper's depth teacher (`--resolution`, default 80x60) under the same protocol: the
 task's CNN encoder in front of the same MLPs.
 Whatever it shows is the figure: nothing here is tuned to make it look good.
