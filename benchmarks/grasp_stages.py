@@ -30,6 +30,8 @@ from tqdm import tqdm
 
 STAGES = ("reach", "contact", "lift", "carry", "success")
 PHASES = ("far", "near", "lifted", "carry")
+NOISE_DIMS = {"all": slice(None), "palm": slice(0, 6), "fingers": slice(6, None)}
+"""--noise-dims -> the palm actions' dims it adds noise to (6 palm pose, then the 5 synergies)."""
 SETTLE_S = 1.0
 """The object's resting height is its lowest in the episode's first second (it is dropped onto the table)."""
 
@@ -63,11 +65,15 @@ def measure(args: argparse.Namespace) -> dict:
   phase_reward = torch.zeros(len(PHASES), len(terms), device=device)  # summed weighted reward per step
   phase_steps = torch.zeros(len(PHASES), device=device)
   noise = torch.Generator(device=device).manual_seed(args.seed)
+  if args.noise_dims != "all" and envs.spec.action_dim != 11:
+    raise SystemExit(f"--noise-dims {args.noise_dims}: needs the palm actions (11 dims), not {envs.spec.action_dim}")
+  noise_mask = torch.zeros(envs.spec.action_dim, device=device)  # [A] 1 where noise is added
+  noise_mask[NOISE_DIMS[args.noise_dims]] = 1.0
   obs = envs.reset()
   for step in tqdm(range(envs.spec.episode_length), desc="grasp stages", unit="step"):
     action = actor(obs)
     if args.action_noise > 0:  # PPO's exploration around this mean: N(action, std), clipped by the action box
-      action = action + args.action_noise * torch.randn(action.shape, generator=noise, device=action.device)
+      action = action + args.action_noise * noise_mask * torch.randn(action.shape, generator=noise, device=action.device)
     batch = envs.step(action)
     actor.observe(batch)
     obs = batch.obs
@@ -97,7 +103,9 @@ def measure(args: argparse.Namespace) -> dict:
     if not bool(live.any()):
       break
   source = f"policy {cfg.checkpoint}" if cfg.checkpoint else f"{cfg.actions} actions"
-  return {"source": source + (f" + N(0, {args.action_noise}^2) noise" if args.action_noise > 0 else ""), "episodes": n,
+  if args.action_noise > 0:
+    source += f" + N(0, {args.action_noise}^2) noise on {args.noise_dims}"
+  return {"source": source, "episodes": n,
           "adr": args.adr, **{s: float(reached[s].float().mean()) for s in STAGES},
           "closest_hand_m": float(closest.median()), "highest_lift_m": float(highest.median()),
           "phases": {p: {"share": float(phase_steps[k] / phase_steps.sum()),
@@ -116,6 +124,8 @@ def main() -> None:
   parser.add_argument("--adr", default="0", help="randomization ranges: an ADR progress in [0, 1] or 'terminal'")
   parser.add_argument("--action-noise", type=float, default=0.0,
                       help="std of Gaussian noise added to every action (a policy's exploration around its mean)")
+  parser.add_argument("--noise-dims", choices=list(NOISE_DIMS), default="all",
+                      help="which palm-action dims get --action-noise: all, the palm pose or the finger synergies")
   parser.add_argument("--reach-m", type=float, default=0.1)
   parser.add_argument("--contact-n", type=float, default=1.0)
   parser.add_argument("--lift-m", type=float, default=0.05)
