@@ -18,6 +18,13 @@ term (weighted, before mjlab's dt scaling): what a learner gains by moving from 
 
   python benchmarks/grasp_stages.py --checkpoint docs/grasp_learning/run/last.pt --num-envs 16
   python benchmarks/grasp_stages.py --task Disagg-Grasp-KukaAllegro-State --actions oracle --num-envs 16
+
+`--action-noise S` adds N(0, S^2) to every action (`--noise-dims` palm or fingers: to those only), as PPO's
+exploration around its mean: how much noise the scripted grasp survives is how much a learner's initial
+std may be for the lift to be seen at all:
+
+  python benchmarks/grasp_stages.py --task Disagg-Grasp-KukaAllegro-State --actions oracle --num-envs 8 \
+      --objects 1 --action-noise 0.37 --noise-dims fingers
 """
 
 from __future__ import annotations
