@@ -38,6 +38,43 @@ def test_first_epoch_minibatches_reproduce_the_rollout_log_probs():
       assert not torch.allclose(wrong_mean, mean, atol=1e-4), "stored states must matter"
 
 
+@pytest.mark.parametrize("rnn_hidden", [0, 64])
+def test_refreshing_the_rollout_policy_reproduces_it_when_nothing_moved(rnn_hidden):
+  """Without normalizers nothing changes between acting and the update: the refresh writes back, in the
+  storage's own layout, the means and log-probs the rollout stored."""
+  ppo = PPOCfg(horizon=12, seq_len=4, num_minibatches=3)
+  model = small_model(actor_rnn_hidden=rnn_hidden, critic_rnn_hidden=rnn_hidden, normalize_obs=False)
+  learner = Learner(PixelReachEnvs(12, seed=1), LearnerCfg(ppo=ppo, model=model), "cpu", seed=0)
+  learner.rollout()
+  learner.rollout()  # mid-episode starts and carried states
+  storage = learner.storage
+  assert storage.dones.any() and not storage.dones.all()
+  mean, log_prob = storage.mean.clone(), storage.log_prob.clone()
+  storage.mean.zero_()
+  storage.log_prob.zero_()
+  learner.ppo.refresh_rollout(storage)
+  torch.testing.assert_close(storage.mean, mean, rtol=1e-5, atol=1e-5)
+  torch.testing.assert_close(storage.log_prob, log_prob, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("rnn_hidden", [0, 64])
+def test_a_refreshed_rollout_policy_leaves_the_kl_only_the_updates_own_steps(rnn_hidden):
+  """At a zero learning rate the update changes nothing, so its KL is the normalizer's drift over the rollout
+  (rsl_rl's and the default), or zero with the refresh."""
+  def kl(refresh):
+    ppo = PPOCfg(horizon=12, seq_len=4, num_minibatches=3, lr_schedule="fixed", learning_rate=0.0,
+                 refresh_rollout_policy=refresh)
+    model = small_model(actor_rnn_hidden=rnn_hidden, critic_rnn_hidden=rnn_hidden, init_log_std=-2.0)
+    learner = Learner(MemoryEnvs(12, seed=1), LearnerCfg(ppo=ppo, model=model), "cpu", seed=0)
+    learner.iterate(2)
+    stats = learner.iterate(2)
+    return stats["kl"], stats["clip_fraction"]
+
+  drift, refreshed = kl(False), kl(True)
+  assert drift[0] > 1e-6
+  assert refreshed[0] < 1e-3 * drift[0] and refreshed[1] == 0.0
+
+
 def _train(envs, learner_cfg, iterations, seed=0):
   learner = Learner(envs, learner_cfg, "cpu", seed=seed)
   returns = [learner.iterate(iterations).get("episode/return", float("nan")) for _ in range(iterations)]

@@ -77,6 +77,11 @@ class PPOCfg:
   """Standardize advantages over the whole rollout."""
   clip_actions: float = 1.0
   """Actions sent to the envs are clipped to +- this (0: no clip)."""
+  refresh_rollout_policy: bool = False
+  """Before the update, recompute the rollout's action means and log-probs under the observation statistics
+  the update starts from, so that the KL (which drives the adaptive rate) and the ratio see only the update's
+  own steps. False keeps what rsl_rl and rl_games do: the rollout's values, which also hold the statistics'
+  drift over the rollout; with a small action std that drift alone can exceed the KL target."""
 
   def minibatches(self, num_envs: int) -> int:
     """Mini-batches per epoch for `num_envs` envs (one learner's), from whichever of the two decides."""
@@ -167,6 +172,8 @@ class PPO:
       mean = s1 / n
       std = torch.sqrt((s2 - n * mean.square()).clamp(min=0.0) / (n - 1).clamp(min=1.0))
       storage.advantages.copy_((adv - mean) / (std + 1e-8))
+    if cfg.refresh_rollout_policy:
+      self.refresh_rollout(storage)
     # Summed on the device and read once at the end: a float() per mini-batch would wait for the GPU.
     sums = torch.zeros(len(STAT_KEYS), device=self.lr.device)  # [stats] float32
     count = 0
@@ -215,6 +222,32 @@ class PPO:
       count += 1
     means = (sums / count).tolist()
     return dict(zip(STAT_KEYS, means)) | {"learning_rate": self.learning_rate}
+
+  @torch.no_grad()
+  def refresh_rollout(self, storage: RolloutStorage) -> None:
+    """Overwrite the stored action means and log-probs with the current policy's (in mini-batch-sized chunks
+    of whole env histories, or of steps for a feed-forward policy), as if it had acted."""
+    chunks = self.cfg.minibatches(storage.num_envs)
+    if self.policy.recurrent:
+      s, l = storage.num_seqs, storage.seq_len
+      groups = list(torch.arange(storage.num_envs, device=storage.device).chunk(chunks))
+      for ids, width in zip(groups, storage.sequence_segments(groups)):
+        batch = storage.sequences(ids)
+        mean, _ = self.evaluate(batch, width)  # [L, S * B, A]
+        log_prob = self.distribution(mean).log_prob(batch["actions"]).sum(-1)
+
+        def back(x: torch.Tensor) -> torch.Tensor:  # [L, S * B, ...] -> [H, B, ...], as stored
+          return x.view(l, s, len(ids), *x.shape[2:]).transpose(0, 1).reshape(s * l, len(ids), *x.shape[2:])
+
+        storage.mean[:, ids] = back(mean)
+        storage.log_prob[:, ids] = back(log_prob)
+      return
+    flat_mean, flat_log_prob = storage.mean.view(-1, storage.mean.shape[-1]), storage.log_prob.view(-1)
+    for ids in torch.arange(storage.horizon * storage.num_envs, device=storage.device).chunk(chunks):
+      batch = storage.samples(ids)
+      mean, _ = self.evaluate(batch)  # [1, B, A]
+      flat_mean[ids] = mean[0]
+      flat_log_prob[ids] = self.distribution(mean).log_prob(batch["actions"]).sum(-1)[0]
 
   def begin_rollout(self) -> None:
     """Remember the log-std the rollout samples with (for the KL against it)."""
