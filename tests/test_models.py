@@ -137,3 +137,13 @@ def test_both_std_parameterizations_give_the_same_gaussian_and_learn(std_type):
   ppo.distribution(mean).log_prob(batch["actions"]).sum(-1).mean().backward()
   assert param.grad is not None and param.grad.abs().sum() > 0
   assert {n for n, _ in policy.named_parameters()} >= {"std_param" if std_type == "scalar" else "log_std"}
+
+
+@pytest.mark.parametrize("std_type", ["log", "scalar"])
+def test_a_per_dim_initial_std_starts_each_dim_at_its_own_and_a_wrong_count_is_refused(std_type):
+  policy = Policy(SPEC, small_model(std_type=std_type, init_log_std=-0.5, init_log_std_dims=(-2.0, -1.0, 0.0)),
+                  ("proprio", "depth"), ("proprio", "privileged"))
+  torch.testing.assert_close(policy.action_log_std(), torch.tensor([-2.0, -1.0, 0.0]))
+  with pytest.raises(ValueError, match=r"init-log-std-dims -2.0 -1.0: 2 values for an action of 3 dims \(accepted: 3"):
+    Policy(SPEC, small_model(std_type=std_type, init_log_std_dims=(-2.0, -1.0)), ("proprio", "depth"),
+           ("proprio", "privileged"))

@@ -55,6 +55,9 @@ class ModelCfg:
   """Critic MLP after the LSTM."""
   init_log_std: float = 0.0
   """Initial log standard deviation of the Gaussian."""
+  init_log_std_dims: tuple[float, ...] = ()
+  """Or one initial log std per action dim, in the action's order (the grasp's palm actions: 6 palm pose, then
+  5 synergies); empty: `init_log_std` for every dim."""
   std_type: Literal["log", "scalar"] = "log"
   """What the Gaussian's learned std parameter is: its log (rl_games, DextrAH) or the std itself (rsl_rl's
   default, clamped at `MIN_STD`)."""
@@ -96,6 +99,16 @@ class ModelCfg:
     if "obs_norm_every_step" in d:
       d["obs_norm_schedule"] = "after_act" if d.pop("obs_norm_every_step") else "rollout"
     return cls(**d)
+
+  def initial_log_std(self, action_dim: int) -> torch.Tensor:
+    """[A] the Gaussian's initial log std: `init_log_std_dims` if given, else `init_log_std` everywhere."""
+    if not self.init_log_std_dims:
+      return torch.full((action_dim,), self.init_log_std)
+    if len(self.init_log_std_dims) != action_dim:
+      raise ValueError(f"--learner.model.init-log-std-dims {' '.join(map(str, self.init_log_std_dims))}: "
+                       f"{len(self.init_log_std_dims)} values for an action of {action_dim} dims (accepted: "
+                       f"{action_dim} values, or none for --learner.model.init-log-std on every dim)")
+    return torch.tensor(self.init_log_std_dims, dtype=torch.float32)
 
   def norm_schedule(self, phases: int) -> str:
     """The schedule a learner with a `phases`-phase env group runs: `obs_norm_schedule` with 'auto' resolved;
@@ -241,10 +254,11 @@ class Policy(nn.Module):
     self.actor_mlp = mlp([self.actor_core.out_dim, *cfg.actor_mlp])
     self.mu = nn.Linear(cfg.actor_mlp[-1] if cfg.actor_mlp else self.actor_core.out_dim, spec.action_dim)
     self.std_type = cfg.std_type
+    log_std = cfg.initial_log_std(spec.action_dim)
     if cfg.std_type == "log":
-      self.log_std = nn.Parameter(torch.full((spec.action_dim,), cfg.init_log_std))
+      self.log_std = nn.Parameter(log_std)
     else:
-      self.std_param = nn.Parameter(torch.full((spec.action_dim,), math.exp(cfg.init_log_std)))
+      self.std_param = nn.Parameter(log_std.exp())
     self.critic_core = RecurrentCore(critic_in, cfg.critic_rnn_hidden, cfg.critic_rnn_layers)
     self.critic_mlp = mlp([self.critic_core.out_dim, *cfg.critic_mlp])
     self.value = nn.Linear(cfg.critic_mlp[-1] if cfg.critic_mlp else self.critic_core.out_dim, 1)

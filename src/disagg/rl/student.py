@@ -186,10 +186,11 @@ class Student(nn.Module):
     head_in = m.actor_mlp[-1] if m.actor_mlp else self.core.out_dim + skip
     self.mu = nn.Linear(head_in, spec.action_dim)
     self.std_type = m.std_type
+    log_std = m.initial_log_std(spec.action_dim)
     if m.std_type == "log":
-      self.log_std = nn.Parameter(torch.full((spec.action_dim,), m.init_log_std))
+      self.log_std = nn.Parameter(log_std)
     else:
-      self.std_param = nn.Parameter(torch.full((spec.action_dim,), math.exp(m.init_log_std)))
+      self.std_param = nn.Parameter(log_std.exp())
     aux_in = head_in + skip if cfg.skip_input else self.core.out_dim
     self.aux = nn.Sequential(mlp([aux_in, *cfg.aux_mlp]),
                              nn.Linear(cfg.aux_mlp[-1] if cfg.aux_mlp else aux_in, aux_dim))
