@@ -7,6 +7,8 @@ _ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("MENAGERIE_ROOT", str(_ROOT.parent / "shared" / "menagerie"))
 os.environ["CUDA_VISIBLE_DEVICES"] = ""
 os.environ.setdefault("MJLAB_WARP_QUIET", "1")
+if os.environ.get("PYTEST_XDIST_WORKER"):  # `-n 2`: one thread per worker, so two workers share two cores
+  os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 
