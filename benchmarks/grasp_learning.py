@@ -7,7 +7,14 @@ MLP actor and critic instead of the paper's 2x1024 LSTM (whose update alone ran 
 an object subset (`--objects`, the first K of the procedural set; 1: the 9.1 cm cuboid), and an initial
 action std of 0.15 (`--init-std`; DextrAH's is 1): the scripted grasp, run through the same actions with
 that much Gaussian noise added, still lifts (`benchmarks/grasp_stages.py --action-noise`: success 0.25 at
-0.15, none at 0.37 or 1), so the lift's reward is there to be found. It runs for a wall-time budget, stops
+0.15, none at 0.37 or 1), so the lift's reward is there to be found. At that std the observation
+normalizer's drift over a rollout is a KL of its own (0.95 in the first update), so the protocol recomputes
+the rollout's action means before each update (`--refresh-rollout-policy`; 0.038 then) and the KL and the
+clip see only the update's own steps. The synergies start at std 0.37 (`--init-std-fingers`: the scripted
+grasp still lifts with that much noise on them alone). Each update is one mini-batch of 16384 samples
+(`--horizon 64` x 256 envs, DextrAH's mini-batch size): with the default 4 mini-batches of 1024, Adam's
+smallest steps already met the KL target, the adaptive rate sat at its floor, and the reach term rose, then
+fell back (with and without the finger-curl term); with 16384 the rate moves between 4e-5 and 3.4e-4. It runs for a wall-time budget, stops
 with Ctrl-C as a user would (it checkpoints), and can go on in later parts (`--resume`: from the log
 folder's last.pt, the curve stays whole). It then reads the TensorBoard scalars back and prints, per
 iteration, the mean of every reward term, the episode return and the success rates, as a table
@@ -37,6 +44,8 @@ TASKS = {"state": "Disagg-Grasp-KukaAllegro-State", "depth": "Disagg-Grasp-KukaA
 """--task -> the registered task: the State teacher, or the paper's depth teacher (its CNN, then the MLPs)."""
 COLUMNS = ("episode/return", "episode/length", "success/instant", "episode/success")
 """Scalars shown besides every `reward_terms/*`."""
+PALM_POSE_DIMS, SYNERGY_DIMS = 6, 5
+"""The palm actions: the palm pose (xyz, rpy), then the finger synergies."""
 
 
 def train(args: argparse.Namespace, log_dir: Path) -> int:
@@ -44,6 +53,9 @@ def train(args: argparse.Namespace, log_dir: Path) -> int:
          "--num-envs", str(args.num_envs), "--sims", str(args.sims), "--iterations", str(args.iterations),
          "--seed", str(args.seed), "--log-dir", str(log_dir), "--env.objects.num-objects", str(args.objects),
          "--learner.model.init-log-std", repr(math.log(args.init_std)),
+         "--learner.model.init-log-std-dims", *[repr(math.log(std)) for std in initial_stds(args)],
+         "--learner.ppo.refresh-rollout-policy", str(args.refresh_rollout_policy),
+         "--learner.ppo.horizon", str(args.horizon), "--learner.ppo.num-minibatches", str(args.num_minibatches),
          "--learner.model.actor-rnn-hidden", "0", "--learner.model.critic-rnn-hidden", "0",
          "--learner.model.actor-mlp", *map(str, args.actor_mlp), "--learner.model.critic-mlp",
          *map(str, args.critic_mlp)]
@@ -62,6 +74,11 @@ def train(args: argparse.Namespace, log_dir: Path) -> int:
   except subprocess.TimeoutExpired:
     proc.send_signal(signal.SIGINT)  # the run checkpoints and stops, as on a user's Ctrl-C
     return proc.wait()
+
+
+def initial_stds(args: argparse.Namespace) -> list[float]:
+  """The palm actions' initial std per dim: --init-std on the palm pose, --init-std-fingers on the synergies."""
+  return [args.init_std] * PALM_POSE_DIMS + [args.init_std_fingers] * SYNERGY_DIMS
 
 
 def table(scalars: dict[str, list[tuple[int, float]]], every: int) -> str:
@@ -114,6 +131,19 @@ def main() -> None:
   parser.add_argument("--init-std", type=float, default=0.15,
                       help="the policy's initial action std (the largest at which the scripted grasp still lifts "
                            "through the same actions: benchmarks/grasp_stages.py --action-noise; DextrAH's is 1)")
+  parser.add_argument("--init-std-fingers", type=float, default=0.37,
+                      help="the synergies' initial std (the scripted grasp still lifts with std 0.37 on the "
+                           "synergies alone, never with it on the palm pose)")
+  parser.add_argument("--refresh-rollout-policy", type=lambda v: {"true": True, "false": False}[v.lower()],
+                      default=True, metavar="{True,False}",
+                      help="recompute the rollout's means and log-probs before the update (PPO's "
+                           "--learner.ppo.refresh-rollout-policy): at std 0.15 the normalizer's drift over a "
+                           "rollout is a KL of its own")
+  parser.add_argument("--horizon", type=int, default=64,
+                      help="steps per env per iteration: 64 x 256 envs = 16384 samples per update, DextrAH's "
+                           "mini-batch size (the default 16 with 4 mini-batches gave 1024 and a learner that "
+                           "rose, then fell back)")
+  parser.add_argument("--num-minibatches", type=int, default=1, help="mini-batches per epoch")
   parser.add_argument("--actor-mlp", type=int, nargs="+", default=[256, 256, 128], help="actor MLP (no LSTM: sized for a CPU)")
   parser.add_argument("--critic-mlp", type=int, nargs="+", default=[512, 256], help="critic MLP (no LSTM)")
   parser.add_argument("--resume", action="store_true", help="go on from the log folder's last.pt")
@@ -127,10 +157,12 @@ def main() -> None:
   parser.add_argument("--every", type=int, default=5, help="print every N-th iteration")
   parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more `disagg train` flags (last)")
   args = parser.parse_args()
-  if not args.init_std > 0:
-    parser.error(f"--init-std {args.init_std}: must be > 0")
-  if args.num_envs < 1 or args.minutes <= 0 or args.every < 1 or args.objects < 1 or args.sims < 0:
-    parser.error("--num-envs, --objects and --every must be >= 1, --sims >= 0 and --minutes > 0")
+  if not args.init_std > 0 or not args.init_std_fingers > 0:
+    parser.error(f"--init-std {args.init_std}, --init-std-fingers {args.init_std_fingers}: must be > 0")
+  if (args.num_envs < 1 or args.minutes <= 0 or args.every < 1 or args.objects < 1 or args.sims < 0
+      or args.horizon < 1 or args.num_minibatches < 1):
+    parser.error("--num-envs, --objects, --every, --horizon and --num-minibatches must be >= 1, --sims >= 0 "
+                 "and --minutes > 0")
   from disagg.eval.logs import read_scalars
 
   start = time.perf_counter()
