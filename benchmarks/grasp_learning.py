@@ -48,8 +48,9 @@ PALM_POSE_DIMS, SYNERGY_DIMS = 6, 5
 """The palm actions: the palm pose (xyz, rpy), then the finger synergies."""
 
 
-def train(args: argparse.Namespace, log_dir: Path) -> int:
-  cmd = [sys.executable, "-m", "disagg.cli", "train", "--task", TASKS[args.task], "--action", "palm", "--device", args.device,
+def train_command(args: argparse.Namespace, log_dir: Path) -> list[str]:
+  """The `disagg train` command line of the protocol (after `python -m disagg.cli`)."""
+  cmd = ["train", "--task", TASKS[args.task], "--action", "palm", "--device", args.device,
          "--num-envs", str(args.num_envs), "--sims", str(args.sims), "--iterations", str(args.iterations),
          "--seed", str(args.seed), "--log-dir", str(log_dir), "--env.objects.num-objects", str(args.objects),
          "--learner.model.init-log-std", repr(math.log(args.init_std)),
@@ -66,7 +67,18 @@ def train(args: argparse.Namespace, log_dir: Path) -> int:
     if not last.is_file():
       sys.exit(f"--resume: {last} does not exist (run a first part without --resume)")
     cmd += ["--resume", str(last)]
-  cmd += args.extra
+  return cmd + args.extra
+
+
+def play_command(args: argparse.Namespace) -> list[str]:
+  """The `disagg play` command line that shows the final policy (after `python -m disagg.cli`)."""
+  return ["play", "--task", TASKS[args.task], "--action", "palm", "--device", args.device,
+          "--env.objects.num-objects", str(args.objects), "--checkpoint", str(args.out / "run" / "last.pt"),
+          "--num-envs", "4", "--grid-worlds", "4", "--steps", str(args.video_steps), "--out", str(args.out / "play")]
+
+
+def train(args: argparse.Namespace, log_dir: Path) -> int:
+  cmd = [sys.executable, "-m", "disagg.cli", *train_command(args, log_dir)]
   print(" ".join(cmd), file=sys.stderr, flush=True)
   proc = subprocess.Popen(cmd, env={**os.environ, "MJLAB_WARP_QUIET": "1"})
   try:
@@ -119,7 +131,7 @@ def plot(scalars: dict[str, list[tuple[int, float]]], path: Path) -> None:
   fig.savefig(path, dpi=110)
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--task", choices=list(TASKS), default="state",
                       help="the State teacher, or the depth teacher (CNN -> MLP) at --resolution")
@@ -156,13 +168,18 @@ def main() -> None:
   parser.add_argument("--out", type=Path, default=Path("out/grasp_learning"), help="log folder, table and plot")
   parser.add_argument("--every", type=int, default=5, help="print every N-th iteration")
   parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more `disagg train` flags (last)")
-  args = parser.parse_args()
+  args = parser.parse_args(argv)
   if not args.init_std > 0 or not args.init_std_fingers > 0:
     parser.error(f"--init-std {args.init_std}, --init-std-fingers {args.init_std_fingers}: must be > 0")
   if (args.num_envs < 1 or args.minutes <= 0 or args.every < 1 or args.objects < 1 or args.sims < 0
       or args.horizon < 1 or args.num_minibatches < 1):
     parser.error("--num-envs, --objects, --every, --horizon and --num-minibatches must be >= 1, --sims >= 0 "
                  "and --minutes > 0")
+  return args
+
+
+def main() -> None:
+  args = parse_args()
   from disagg.eval.logs import read_scalars
 
   start = time.perf_counter()
@@ -182,10 +199,7 @@ def main() -> None:
   plot(scalars, args.out / "learning.png")
   print(f"plot: {args.out / 'learning.png'}")
   if args.video_steps > 0:  # the final policy, as a user would watch it
-    subprocess.run([sys.executable, "-m", "disagg.cli", "play", "--task", TASKS[args.task], "--action", "palm", "--device",
-                    args.device, "--env.objects.num-objects", str(args.objects), "--checkpoint",
-                    str(args.out / "run" / "last.pt"), "--num-envs", "4", "--grid-worlds", "4", "--steps",
-                    str(args.video_steps), "--out", str(args.out / "play")], check=False,
+    subprocess.run([sys.executable, "-m", "disagg.cli", *play_command(args)], check=False,
                    env={**os.environ, "MJLAB_WARP_QUIET": "1"})
 
 
