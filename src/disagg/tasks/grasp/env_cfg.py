@@ -90,7 +90,9 @@ class RewardsCfg:
   goal_scale_terminal: float = 20.0
   """goal_scale at full ADR progress: ADR sharpens the object-to-goal term linearly (DextrAH: 15 -> 20)."""
   finger_curl_weight: float = -0.01
-  """Weight of the squared finger deviation from `curl_pose` (DextrAH: -0.01)."""
+  """Weight of the squared finger deviation from `curl_pose` at ADR level 0 (DextrAH: -0.01)."""
+  finger_curl_weight_terminal: float = -0.005
+  """finger_curl_weight at full ADR progress: ADR relaxes it linearly (DextrAH: -0.01 -> -0.005)."""
   curl_pose: tuple[float, ...] = CURL_POSE
   """The finger-curl term's reference joint angles, `HAND_JOINTS` order [rad] (DextrAH's `curled_q`)."""
   action_weight: float = 0.0
@@ -257,21 +259,23 @@ def _observations(task: GraspTaskCfg, sizes: tuple[float, ...], env_offset: int,
   return groups
 
 
-def _annealed(r: RewardsCfg, alpha: float) -> tuple[float, float]:
-  """The lift weight and the object-to-goal sharpness at ADR progress `alpha`."""
+def _annealed(r: RewardsCfg, alpha: float) -> tuple[float, float, float]:
+  """The lift weight, the object-to-goal sharpness and the finger-curl weight at ADR progress `alpha`
+  (DextrAH's `reward_weights`: each linear from its level-0 value to its terminal one)."""
   return (r.lift_weight + alpha * (r.lift_weight_terminal - r.lift_weight),
-          r.goal_scale + alpha * (r.goal_scale_terminal - r.goal_scale))
+          r.goal_scale + alpha * (r.goal_scale_terminal - r.goal_scale),
+          r.finger_curl_weight + alpha * (r.finger_curl_weight_terminal - r.finger_curl_weight))
 
 
 def _rewards(task: GraspTaskCfg) -> dict[str, RewardTermCfg]:
   r, goal = task.rewards, task.table.goal
-  lift_weight, goal_scale = _annealed(r, 0.0)
+  lift_weight, goal_scale, curl_weight = _annealed(r, 0.0)
   terms = {
     "reach": RewardTermCfg(func=mdp.reach, weight=r.scale * r.reach_weight, params={"scale": r.reach_scale}),
     "object_to_goal": RewardTermCfg(func=mdp.object_to_goal, weight=r.scale * r.goal_weight,
                                     params={"goal": goal, "scale": goal_scale}),
     "lift": RewardTermCfg(func=mdp.lift, weight=r.scale * lift_weight, params={"goal": goal, "scale": r.lift_scale}),
-    "finger_curl": RewardTermCfg(func=mdp.finger_curl, weight=r.scale * r.finger_curl_weight,
+    "finger_curl": RewardTermCfg(func=mdp.finger_curl, weight=r.scale * curl_weight,
                                  params={"pose": r.curl_pose}),
   }
   if r.action_weight != 0:
@@ -310,9 +314,11 @@ def apply_adr(env, task: GraspTaskCfg, alpha: float) -> RandRanges:
     obs.get_term_cfg("proprio", f"joint_{which}").params.update(_joint_noise(r, which))
   if task.emits("object"):
     obs.get_term_cfg("object", "pose").params.update(_object_pose_noise(r))
-  lift_weight, goal_scale = _annealed(task.rewards, alpha)
-  env.reward_manager.get_term_cfg("lift").weight = task.rewards.scale * lift_weight
-  env.reward_manager.get_term_cfg("object_to_goal").params["scale"] = goal_scale
+  lift_weight, goal_scale, curl_weight = _annealed(task.rewards, alpha)
+  rewards = env.reward_manager
+  rewards.get_term_cfg("lift").weight = task.rewards.scale * lift_weight
+  rewards.get_term_cfg("object_to_goal").params["scale"] = goal_scale
+  rewards.get_term_cfg("finger_curl").weight = task.rewards.scale * curl_weight
   return r
 
 
