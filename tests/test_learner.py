@@ -12,23 +12,25 @@ from disagg.tasks.toy import MemoryEnvs, PixelReachEnvs
 from test_ppo import small_model
 
 
-def _cfg():
-  return LearnerCfg(ppo=PPOCfg(horizon=8, seq_len=4, num_minibatches=2, learning_rate=1e-3), model=small_model())
+def _cfg(**ppo):
+  return LearnerCfg(ppo=PPOCfg(horizon=8, seq_len=4, num_minibatches=2, learning_rate=1e-3, **ppo),
+                    model=small_model())
 
 
-@pytest.mark.parametrize("env_cls", [MemoryEnvs, PixelReachEnvs])
-def test_resume_is_bitwise_identical_to_an_uninterrupted_run(tmp_path, env_cls):
-  straight = Learner(env_cls(16, seed=3), _cfg(), "cpu", seed=7)
+@pytest.mark.parametrize("env_cls, ppo", [(MemoryEnvs, {}), (PixelReachEnvs, {}),
+                                          (MemoryEnvs, {"noise_correlation": (0.9,)})])
+def test_resume_is_bitwise_identical_to_an_uninterrupted_run(tmp_path, env_cls, ppo):
+  straight = Learner(env_cls(16, seed=3), _cfg(**ppo), "cpu", seed=7)
   for _ in range(4):
     straight.iterate(4)
 
-  first = Learner(env_cls(16, seed=3), _cfg(), "cpu", seed=7)
+  first = Learner(env_cls(16, seed=3), _cfg(**ppo), "cpu", seed=7)
   for _ in range(2):
     first.iterate(4)
   first.save(tmp_path / "ckpt.pt")
   for _ in range(3):  # wander off: the resumed learner must not depend on anything left in memory
     first.iterate(4)
-  resumed = Learner(env_cls(16, seed=99), _cfg(), "cpu", seed=123)
+  resumed = Learner(env_cls(16, seed=99), _cfg(**ppo), "cpu", seed=123)
   resumed.load(tmp_path / "ckpt.pt")
   assert resumed.iteration == 2
   for _ in range(2):
@@ -37,6 +39,43 @@ def test_resume_is_bitwise_identical_to_an_uninterrupted_run(tmp_path, env_cls):
   for (name, a), b in zip(straight.policy.state_dict().items(), resumed.policy.state_dict().values()):
     assert torch.equal(a, b), name
   assert resumed.ppo.learning_rate == straight.ppo.learning_rate
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.9])
+def test_correlated_action_noise_follows_its_ar1_recurrence_and_restarts_with_each_episode(rho):
+  """The rollout's noise (actions - means) / std, against the independent draws replayed from the learner's
+  generator: e_t = rho e_(t-1) + sqrt(1 - rho^2) n_t inside an episode, e_t = n_t at its first step."""
+  horizon = 16  # MemoryEnvs' episodes last 6 steps: several starts inside one rollout, and a carry across
+  cfg = _cfg(noise_correlation=(rho,))
+  cfg.ppo.horizon = horizon
+  learner = Learner(MemoryEnvs(8, seed=1), cfg, "cpu", seed=5)
+  for _ in range(2):  # the second rollout starts mid-episode: its first step continues the carried noise
+    last = learner.noise.clone()
+    replay = torch.Generator()
+    replay.set_state(learner.generator.get_state())
+    learner.rollout()
+  s = learner.storage
+  noise = (s.actions - s.mean) / learner.policy.action_log_std().exp()
+  draws = torch.stack([torch.randn((8, 1), generator=replay) for _ in range(horizon)])
+  expected, prev = [], last
+  for t in range(horizon):
+    step = torch.where(s.starts[t].unsqueeze(-1), draws[t], rho * prev + (1 - rho ** 2) ** 0.5 * draws[t])
+    expected.append(step)
+    prev = step
+  assert not s.starts[0].all() and s.starts[1:].any()  # both branches are exercised
+  torch.testing.assert_close(noise, torch.stack(expected), rtol=1e-4, atol=1e-4)
+  if rho == 0:
+    torch.testing.assert_close(noise, draws, rtol=1e-4, atol=1e-4)  # off: the independent draws, as before
+
+
+@pytest.mark.parametrize("given, message", [
+  ((1.0,), "each value must lie in \\[0, 1\\)"),
+  ((-0.1,), "each value must lie in \\[0, 1\\)"),
+  ((0.5, 0.5), "2 values for an action of 1 dims"),
+])
+def test_bad_noise_correlation_is_refused_naming_the_flag(given, message):
+  with pytest.raises(ValueError, match="--learner.ppo.noise-correlation .*" + message):
+    Learner(MemoryEnvs(4), _cfg(noise_correlation=given), "cpu")
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):

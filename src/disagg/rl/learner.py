@@ -6,8 +6,8 @@ phase: receive a phase's observations, infer its actions, send them, and go on t
 simulators step this one. The learning is the same as with one phase: every env sees the same policy, the
 same noise (drawn once per step for all envs) and lands in the same storage slots.
 Checkpoints are written atomically and hold everything a bitwise-exact resume needs: weights, optimizer,
-normalizers, RNG states, the rollout carry (last observation, LSTM states, episode starts), the env's own
-state when it can give one, iteration, the ADR level and curriculum state.
+normalizers, RNG states, the rollout carry (last observation, LSTM states, episode starts, correlated action
+noise), the env's own state when it can give one, iteration, the ADR level and curriculum state.
 """
 
 from __future__ import annotations
@@ -210,6 +210,10 @@ class Learner:
     self.obs = self._split_phases(reset_obs)  # per phase: {group: [its blocks, block_envs, ...]}
     self.state = self.policy.initial_state(spec.num_envs, self.device)
     self.starts = torch.ones(spec.num_envs, dtype=torch.bool, device=self.device)
+    rho = cfg.ppo.noise_rho(spec.action_dim)  # refused before the first rollout when it does not fit
+    self.noise_rho = None if rho is None else rho.to(self.device)
+    # Each env's correlated action noise, [N, A] (its last step's; an episode's first step draws afresh)
+    self.noise = torch.zeros((spec.num_envs, spec.action_dim), device=self.device)
 
   def _split_phases(self, obs: dict[str, torch.Tensor]) -> list[dict[str, torch.Tensor]]:
     """Full observations ([N, ...] or [blocks, block_envs, ...]) -> one dict per phase (views)."""
@@ -223,6 +227,20 @@ class Learner:
     n = self.envs.spec.num_envs
     noise = torch.randn((self.total_envs, action_dim), generator=self.generator, device=self.device)
     return noise[self.env_offset:self.env_offset + n]
+
+  def _correlate(self, fresh: torch.Tensor, starts: torch.Tensor, phase: int) -> torch.Tensor:
+    """Phase `phase`'s action noise [its envs, A] from this step's independent draw `fresh` ([N, A], all
+    phases): as drawn where `noise_correlation` is off or an episode starts, else the AR(1) step from the
+    env's last noise (kept for its next step)."""
+    storage = self.storage
+    draw = storage.phase(fresh, phase).flatten(0, 1)
+    if self.noise_rho is None:
+      return draw
+    last = storage.phase(self.noise, phase).flatten(0, 1)
+    rho = self.noise_rho
+    noise = torch.where(starts.unsqueeze(-1), draw, rho * last + (1.0 - rho.square()).sqrt() * draw)
+    storage.put(self.noise, noise, phase)
+    return noise
 
   def _fold_in(self, phases: list[dict[str, torch.Tensor]]) -> None:
     """Every phase's current observations into the normalizers as one batch (so that, pipelined or not,
@@ -279,7 +297,7 @@ class Learner:
             self._fold_in(self.obs)
         state, starts = carry(p)
         mean, value_norm, next_state = self.policy.act(self.obs[p], state, starts)
-        actions = mean + storage.phase(noise, p).flatten(0, 1) * std
+        actions = mean + self._correlate(noise, starts, p) * std
         # PPO.distribution validates its arguments, which reads the device (`if not valid.all()`)
         gaussian = torch.distributions.Normal(mean, std.expand_as(mean), validate_args=False)
         log_prob = gaussian.log_prob(actions).sum(-1)
@@ -340,7 +358,7 @@ class Learner:
             "shuffle_rng": self.shuffle_generator.get_state(),
             "carry": {"obs": [{g: x.clone() for g, x in obs.items()} for obs in self.obs],
                       "state": {k: tuple(x.clone() for x in hc) for k, hc in self.state.items()},
-                      "starts": self.starts.clone()}, "env": env_state,
+                      "starts": self.starts.clone(), "noise": self.noise.clone()}, "env": env_state,
             "curriculum": curriculum, "adr": self.adr.state_dict(), "spec": self.envs.spec.to_dict(),
             "groups": {"actor": self.policy.actor_groups, "critic": self.policy.critic_groups},
             "config": asdict(self.cfg), "task": self.task, "task_cfg": self.task_cfg}
@@ -363,6 +381,8 @@ class Learner:
         self.obs = [{g: x.to(self.device) for g, x in obs.items()} for obs in carry["obs"]]
       self.state = {k: tuple(x.to(self.device) for x in hc) for k, hc in carry["state"].items()}
       self.starts = carry["starts"].to(self.device)
+      if "noise" in carry:  # older checkpoints: no correlated noise to carry
+        self.noise = carry["noise"].to(self.device)
     if "adr" in state and self.cfg.adr.enabled:
       self.adr.load_state_dict(state["adr"])
       self.envs.set_adr_level(self.adr.level, self.adr.increments)

@@ -82,6 +82,24 @@ class PPOCfg:
   the update starts from, so that the KL (which drives the adaptive rate) and the ratio see only the update's
   own steps. False keeps what rsl_rl and rl_games do: the rollout's values, which also hold the statistics'
   drift over the rollout; with a small action std that drift alone can exceed the KL target."""
+  noise_correlation: tuple[float, ...] = ()
+  """Step-to-step correlation of each env's action noise, in [0, 1): an AR(1) process that restarts with each
+  episode, e_t = rho e_(t-1) + sqrt(1 - rho^2) n_t, so each step's noise is still N(0, 1) (the Gaussian whose
+  log-probabilities PPO uses) but the exploration holds a direction for ~1 / (1 - rho) steps. One value for
+  every action dim or one per dim; empty: independent draws (rsl_rl, rl_games)."""
+
+  def noise_rho(self, action_dim: int) -> torch.Tensor | None:
+    """[A] the noise correlation per action dim, or None for independent draws (every rho 0)."""
+    given = self.noise_correlation
+    flag = f"--learner.ppo.noise-correlation {' '.join(map(str, given))}"
+    if len(given) not in (0, 1, action_dim):
+      raise ValueError(f"{flag}: {len(given)} values for an action of {action_dim} dims (accepted: one value, "
+                       f"{action_dim} values, or none)")
+    if any(not 0.0 <= rho < 1.0 for rho in given):
+      raise ValueError(f"{flag}: each value must lie in [0, 1)")
+    if not any(given):
+      return None
+    return torch.tensor(given, dtype=torch.float32).expand(action_dim).clone()
 
   def minibatches(self, num_envs: int) -> int:
     """Mini-batches per epoch for `num_envs` envs (one learner's), from whichever of the two decides."""
