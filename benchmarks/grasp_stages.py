@@ -76,11 +76,16 @@ def measure(args: argparse.Namespace) -> dict:
     raise SystemExit(f"--noise-dims {args.noise_dims}: needs the palm actions (11 dims), not {envs.spec.action_dim}")
   noise_mask = torch.zeros(envs.spec.action_dim, device=device)  # [A] 1 where noise is added
   noise_mask[NOISE_DIMS[args.noise_dims]] = 1.0
+  rho = args.noise_correlation
+  drawn = None  # [N, A] this episode's noise so far (one episode per world: it never restarts)
   obs = envs.reset()
   for step in tqdm(range(envs.spec.episode_length), desc="grasp stages", unit="step"):
     action = actor(obs)
     if args.action_noise > 0:  # PPO's exploration around this mean: N(action, std), clipped by the action box
-      action = action + args.action_noise * noise_mask * torch.randn(action.shape, generator=noise, device=action.device)
+      fresh = torch.randn(action.shape, generator=noise, device=action.device)
+      # as the learner's --learner.ppo.noise-correlation: AR(1), each step still N(0, 1)
+      drawn = fresh if drawn is None else rho * drawn + (1.0 - rho ** 2) ** 0.5 * fresh
+      action = action + args.action_noise * noise_mask * drawn
     batch = envs.step(action)
     actor.observe(batch)
     obs = batch.obs
@@ -112,6 +117,8 @@ def measure(args: argparse.Namespace) -> dict:
   source = f"policy {cfg.checkpoint}" if cfg.checkpoint else f"{cfg.actions} actions"
   if args.action_noise > 0:
     source += f" + N(0, {args.action_noise}^2) noise on {args.noise_dims}"
+    if rho > 0:
+      source += f", step-to-step correlation {rho}"
   return {"source": source, "episodes": n,
           "adr": args.adr, **{s: float(reached[s].float().mean()) for s in STAGES},
           "closest_hand_m": float(closest.median()), "highest_lift_m": float(highest.median()),
@@ -133,6 +140,9 @@ def main() -> None:
                       help="std of Gaussian noise added to every action (a policy's exploration around its mean)")
   parser.add_argument("--noise-dims", choices=list(NOISE_DIMS), default="all",
                       help="which palm-action dims get --action-noise: all, the palm pose or the finger synergies")
+  parser.add_argument("--noise-correlation", type=float, default=0.0,
+                      help="step-to-step correlation of --action-noise in [0, 1) (AR(1), as the learner's "
+                           "--learner.ppo.noise-correlation; 0: independent draws)")
   parser.add_argument("--reach-m", type=float, default=0.1)
   parser.add_argument("--contact-n", type=float, default=1.0)
   parser.add_argument("--lift-m", type=float, default=0.05)
@@ -144,6 +154,8 @@ def main() -> None:
     parser.error(f"--num-envs {args.num_envs}: must be >= 1")
   if not args.action_noise >= 0:
     parser.error(f"--action-noise {args.action_noise}: must be >= 0 (0: the actions as they are)")
+  if not 0.0 <= args.noise_correlation < 1.0:
+    parser.error(f"--noise-correlation {args.noise_correlation}: must lie in [0, 1) (0: independent draws)")
   r = measure(args)
   print(f"\n{r['source']}, {r['episodes']} episodes at ADR {r['adr']}: "
         + ", ".join(f"{s} {r[s]:.2f}" for s in STAGES)
