@@ -48,6 +48,7 @@ def measure(args: argparse.Namespace) -> dict:
   from disagg.envs import LocalEnvs
   from disagg.eval.evaluate import adr_progress
   from disagg.eval.play import Actor, build_view_env, check_view_cfg
+  from disagg.rl.learner import correlated_noise
   from disagg.tasks.grasp import mdp
   from disagg.tasks.grasp.env_cfg import FINGERTIP_SENSOR
 
@@ -83,8 +84,7 @@ def measure(args: argparse.Namespace) -> dict:
     action = actor(obs)
     if args.action_noise > 0:  # PPO's exploration around this mean: N(action, std), clipped by the action box
       fresh = torch.randn(action.shape, generator=noise, device=action.device)
-      # as the learner's --learner.ppo.noise-correlation: AR(1), each step still N(0, 1)
-      drawn = fresh if drawn is None else rho * drawn + (1.0 - rho ** 2) ** 0.5 * fresh
+      drawn = fresh if drawn is None else correlated_noise(drawn, fresh, rho)  # as the learner's
       action = action + args.action_noise * noise_mask * drawn
     batch = envs.step(action)
     actor.observe(batch)

@@ -64,6 +64,12 @@ def default_groups(names: tuple[str, ...], images: tuple[str, ...]) -> tuple[tup
   raise ValueError(f"observation groups {names}: set --actor-groups and --critic-groups")
 
 
+def correlated_noise(last: torch.Tensor, draw: torch.Tensor, rho) -> torch.Tensor:
+  """One AR(1) step of action noise: rho * last + sqrt(1 - rho^2) * draw, still N(0, 1) per step when `last`
+  and `draw` are (`--learner.ppo.noise-correlation`; rho a float or a tensor broadcast over the last dim)."""
+  return rho * last + (1.0 - rho * rho) ** 0.5 * draw
+
+
 def atomic_save(obj, path: Path) -> None:
   """torch.save to a temporary file in the same folder, fsync, then rename over `path`."""
   path = Path(path)
@@ -237,8 +243,7 @@ class Learner:
     if self.noise_rho is None:
       return draw
     last = storage.phase(self.noise, phase).flatten(0, 1)
-    rho = self.noise_rho
-    noise = torch.where(starts.unsqueeze(-1), draw, rho * last + (1.0 - rho.square()).sqrt() * draw)
+    noise = torch.where(starts.unsqueeze(-1), draw, correlated_noise(last, draw, self.noise_rho))
     storage.put(self.noise, noise, phase)
     return noise
 
