@@ -5,7 +5,7 @@ time-out, held success or the object leaving the workspace), with a checkpoint's
 grasp / random actions as references. Per episode it records, over its steps:
 
   reach    the farthest palm/fingertip point within --reach-m of the object centre (the reach term's distance)
-  contact  a fingertip pressing (> --contact-n N) while the hand is within --reach-m of the object
+  contact  a fingertip pressing on the object (> --contact-n N; a sensor that filters out the table's contacts)
   lift     the object --lift-m above where it rested after landing (its lowest height in the first second)
   carry    the object within --carry-m of the goal
   success  the object within the success threshold of the goal (`success/instant`'s flag)
@@ -50,13 +50,14 @@ def measure(args: argparse.Namespace) -> dict:
   from disagg.eval.play import Actor, build_view_env, check_view_cfg
   from disagg.rl.learner import correlated_noise
   from disagg.tasks.grasp import mdp
-  from disagg.tasks.grasp.env_cfg import FINGERTIP_SENSOR
+  from disagg.tasks.grasp.env_cfg import OBJECT_CONTACT_SENSOR
 
   cfg = EvalCfg(task=args.task, checkpoint=args.checkpoint, actions="policy" if args.checkpoint else args.actions,
                 num_envs=args.num_envs, device=args.device, seed=args.seed, episodes=args.num_envs)
   if args.objects is not None:
     cfg.env.objects.num_objects = args.objects
   task = check_view_cfg(cfg, cfg.checkpoint, "grasp_stages")
+  task.object_contact_sensor = True  # unobserved: the policy sees what it was trained on
   env, _ = build_view_env(cfg, task, play=False)
   env.set_adr_progress(adr_progress(args.adr, None))
   envs = LocalEnvs(env)
@@ -92,7 +93,7 @@ def measure(args: argparse.Namespace) -> dict:
     d_hand = mdp._hand_distance(env)  # [N] after the step (for a world just reset: its new episode's: masked)
     z = mdp.object_pos(env)[:, 2]
     d_goal = mdp._goal_distance(env, goal)
-    force = env.scene[FINGERTIP_SENSOR].data.force.norm(dim=-1).amax(dim=-1)  # [N] largest fingertip force, N
+    force = env.scene[OBJECT_CONTACT_SENSOR].data.force.norm(dim=-1).amax(dim=-1)  # [N] largest on the object, N
     now = live & ~batch.done
     if step < settle_steps:
       rest = torch.where(now, torch.minimum(rest, z), rest)
@@ -100,7 +101,7 @@ def measure(args: argparse.Namespace) -> dict:
     closest = torch.where(now, torch.minimum(closest, d_hand), closest)
     highest = torch.where(now & (step >= settle_steps), torch.maximum(highest, lift), highest)
     reached["reach"] |= now & (d_hand <= args.reach_m)
-    reached["contact"] |= now & (d_hand <= args.reach_m) & (force > args.contact_n)
+    reached["contact"] |= now & (force > args.contact_n)
     reached["lift"] |= now & (step >= settle_steps) & (lift >= args.lift_m)
     reached["carry"] |= now & (d_goal <= args.carry_m)
     reached["success"] |= live & batch.success  # the step's own flag, before any reset
@@ -144,7 +145,8 @@ def main() -> None:
                       help="step-to-step correlation of --action-noise in [0, 1) (AR(1), as the learner's "
                            "--learner.ppo.noise-correlation; 0: independent draws)")
   parser.add_argument("--reach-m", type=float, default=0.1)
-  parser.add_argument("--contact-n", type=float, default=1.0)
+  parser.add_argument("--contact-n", type=float, default=1.0,
+                      help="fingertip force on the object [N] that counts as contact")
   parser.add_argument("--lift-m", type=float, default=0.05)
   parser.add_argument("--carry-m", type=float, default=0.2)
   parser.add_argument("--device", default="cpu")

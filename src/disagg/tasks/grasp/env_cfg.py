@@ -29,7 +29,7 @@ from disagg.tasks.grasp.appearance import add_key_light, add_table, appearance_e
 from disagg.tasks.grasp.actions import JointActionCfg, PalmActionCfg, joint_action_term, palm_action_term
 from disagg.tasks.grasp.cameras import (
   DEPTH_CAMERA, STEREO_CAMERAS, CameraCfg, add_cameras, camera_sensor_cfgs)
-from disagg.tasks.grasp.objects import ObjectsCfg, load_objects, objects_entity_cfg
+from disagg.tasks.grasp.objects import OBJECT_BODY, ObjectsCfg, load_objects, objects_entity_cfg
 from disagg.tasks.grasp.randomization import RandomizationCfg, RandRanges, nominal, randomization_events
 from disagg.tasks.grasp.robot import FINGERTIP_BODIES, RobotCfg, kuka_allegro_cfg
 
@@ -39,6 +39,8 @@ EXTRA_OBS = ("depth", "object", "object_pos")
 SCENE_ENTITY = "table"
 """Entity holding the floor, the table and the cameras."""
 FINGERTIP_SENSOR = "fingertip_contact"
+OBJECT_CONTACT_SENSOR = "fingertip_object_contact"
+"""Contact sensor of the fingertips against the object only (`GraspTaskCfg.object_contact_sensor`)."""
 SUCCESS_TERM = "success"
 """Termination term of a held success (`GraspEnv` reads its state)."""
 TRAIN_HOLD_S = 10.0
@@ -151,6 +153,9 @@ class GraspTaskCfg:
   none; the critic always sees them exact, in `privileged`)."""
   viewer_camera: bool = False
   """Add an RGB camera that no policy observes, for videos of tasks without cameras."""
+  object_contact_sensor: bool = False
+  """Add a sensor of the fingertips' contact force against the object alone (the table's filtered out), that no
+  policy observes: the contact stage of `benchmarks/grasp_stages.py`."""
   nconmax: int = 64
   """Contacts per world the solver allocates."""
   njmax: int = 400
@@ -342,6 +347,12 @@ def make_env_cfg(task: GraspTaskCfg, num_envs: int, play: bool = False, env_offs
     primary=ContactMatch(mode="body", pattern=FINGERTIP_BODIES, entity="robot"),
     fields=("found", "force"), reduce="netforce")
   sensors = (fingertips,)
+  if task.object_contact_sensor:
+    sensors += (ContactSensorCfg(
+      name=OBJECT_CONTACT_SENSOR,
+      primary=ContactMatch(mode="body", pattern=FINGERTIP_BODIES, entity="robot"),
+      secondary=ContactMatch(mode="body", pattern=OBJECT_BODY, entity="object"),
+      fields=("found", "force"), reduce="netforce"),)
   for kind in task.camera_kinds:
     sensors += camera_sensor_cfgs(task.camera, kind, SCENE_ENTITY, textures=task.rgb_images)
   if task.viewer_camera:
