@@ -10,11 +10,12 @@ grasp / random actions as references. Per episode it records, over its steps:
   carry    the object within --carry-m of the goal
   success  the object within the success threshold of the goal (`success/instant`'s flag)
 
-and prints the share of episodes reaching each stage, with the median closest hand distance and the median
-highest lift. It also splits the steps by where the object and hand are at each one (far: hand beyond
---reach-m; near: within it, object not lifted; lifted: --lift-m above rest, away from the goal; carry:
-within --carry-m of the goal) and prints each phase's share of steps and its mean reward per step, term by
-term (weighted, before mjlab's dt scaling): what a learner gains by moving from one phase to the next.
+and prints the share of episodes reaching each stage, with the median closest hand distance, the median
+time in contact and the median highest lift. It also splits the steps by where the object and hand are at
+each one (far: hand beyond --reach-m; near: within it, object not lifted; lifted: --lift-m above rest, away
+from the goal; carry: within --carry-m of the goal) and prints each phase's share of steps and its mean
+reward per step, term by term (weighted, before mjlab's dt scaling): what a learner gains by moving from one
+phase to the next.
 
   python benchmarks/grasp_stages.py --checkpoint docs/grasp_learning/run/last.pt --num-envs 16
   python benchmarks/grasp_stages.py --task Disagg-Grasp-KukaAllegro-State --actions oracle --num-envs 16
@@ -70,6 +71,7 @@ def measure(args: argparse.Namespace) -> dict:
   closest = torch.full((n,), float("inf"), device=device)  # [N] m
   rest = torch.full((n,), float("inf"), device=device)  # [N] resting height, m
   highest = torch.zeros(n, device=device)  # [N] highest lift above rest, m
+  touching = torch.zeros(n, device=device)  # [N] steps with a fingertip pressing on the object
   terms = env.reward_manager.active_terms
   phase_reward = torch.zeros(len(PHASES), len(terms), device=device)  # summed weighted reward per step
   phase_steps = torch.zeros(len(PHASES), device=device)
@@ -81,7 +83,9 @@ def measure(args: argparse.Namespace) -> dict:
   rho = args.noise_correlation
   drawn = None  # [N, A] this episode's noise so far (one episode per world: it never restarts)
   obs = envs.reset()
-  for step in tqdm(range(envs.spec.episode_length), desc="grasp stages", unit="step"):
+  steps = envs.spec.episode_length if args.seconds is None else min(envs.spec.episode_length,
+                                                                     round(args.seconds / env.step_dt))
+  for step in tqdm(range(steps), desc="grasp stages", unit="step"):
     action = actor(obs)
     if args.action_noise > 0:  # PPO's exploration around this mean: N(action, std), clipped by the action box
       fresh = torch.randn(action.shape, generator=noise, device=action.device)
@@ -102,6 +106,7 @@ def measure(args: argparse.Namespace) -> dict:
     highest = torch.where(now & (step >= settle_steps), torch.maximum(highest, lift), highest)
     reached["reach"] |= now & (d_hand <= args.reach_m)
     reached["contact"] |= now & (force > args.contact_n)
+    touching += (now & (force > args.contact_n)).float()
     reached["lift"] |= now & (step >= settle_steps) & (lift >= args.lift_m)
     reached["carry"] |= now & (d_goal <= args.carry_m)
     reached["success"] |= live & batch.success  # the step's own flag, before any reset
@@ -123,18 +128,21 @@ def measure(args: argparse.Namespace) -> dict:
   return {"source": source, "episodes": n,
           "adr": args.adr, **{s: float(reached[s].float().mean()) for s in STAGES},
           "closest_hand_m": float(closest.median()), "highest_lift_m": float(highest.median()),
+          "contact_s": float(touching.median()) * env.step_dt,
           "phases": {p: {"share": float(phase_steps[k] / phase_steps.sum()),
                          **{t: float(phase_reward[k, i] / phase_steps[k]) if phase_steps[k] else None
                             for i, t in enumerate(terms)}} for k, p in enumerate(PHASES)}}
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--checkpoint", type=Path, default=None, help="a policy (its task settings are taken)")
   parser.add_argument("--actions", choices=("oracle", "random", "zero"), default="oracle",
                       help="without --checkpoint: the scripted grasp, random or zero actions")
   parser.add_argument("--task", default="Disagg-Grasp-KukaAllegro-Depth", help="(a checkpoint's is taken)")
   parser.add_argument("--num-envs", type=int, default=16, help="worlds, one episode each")
+  parser.add_argument("--seconds", type=float, default=None,
+                      help="measure only each episode's first seconds (default: the whole episode)")
   parser.add_argument("--objects", type=int, default=None, help="procedural objects (a checkpoint's is taken)")
   parser.add_argument("--adr", default="0", help="randomization ranges: an ADR progress in [0, 1] or 'terminal'")
   parser.add_argument("--action-noise", type=float, default=0.0,
@@ -151,17 +159,24 @@ def main() -> None:
   parser.add_argument("--carry-m", type=float, default=0.2)
   parser.add_argument("--device", default="cpu")
   parser.add_argument("--seed", type=int, default=0)
-  args = parser.parse_args()
+  args = parser.parse_args(argv)
   if args.num_envs < 1:
     parser.error(f"--num-envs {args.num_envs}: must be >= 1")
+  if args.seconds is not None and not args.seconds > 0:
+    parser.error(f"--seconds {args.seconds}: must be > 0 (or left out: the whole episode)")
   if not args.action_noise >= 0:
     parser.error(f"--action-noise {args.action_noise}: must be >= 0 (0: the actions as they are)")
   if not 0.0 <= args.noise_correlation < 1.0:
     parser.error(f"--noise-correlation {args.noise_correlation}: must lie in [0, 1) (0: independent draws)")
-  r = measure(args)
+  return args
+
+
+def main() -> None:
+  r = measure(parse_args())
   print(f"\n{r['source']}, {r['episodes']} episodes at ADR {r['adr']}: "
         + ", ".join(f"{s} {r[s]:.2f}" for s in STAGES)
-        + f"; median closest hand {r['closest_hand_m'] * 100:.1f} cm, median highest lift {r['highest_lift_m'] * 100:.1f} cm")
+        + f"; median closest hand {r['closest_hand_m'] * 100:.1f} cm, median time in contact {r['contact_s']:.1f} s, "
+        f"median highest lift {r['highest_lift_m'] * 100:.1f} cm")
   terms = [t for t in next(iter(r["phases"].values())) if t != "share"]
   print("\n| phase | share of steps | reward per step | " + " | ".join(terms) + " |\n" + "|---" * (len(terms) + 3) + "|")
   for name, row in r["phases"].items():

@@ -1,0 +1,37 @@
+"""benchmarks/grasp_stages.py, where a grasp policy stops: the scripted grasp on the cube, domain randomization
+as trained at ADR level 0, gets through the stages in order, and its contact is the fingertips' on the object."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EPISODES = 3
+SECONDS = 5.0
+"""The scripted grasp's approach, descent, close and lift (4.1 s), and the object at the goal after them."""
+
+
+@pytest.fixture(scope="module")
+def stages():
+  spec = importlib.util.spec_from_file_location("grasp_stages", ROOT / "benchmarks" / "grasp_stages.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module
+
+
+def test_the_scripted_grasp_touches_before_it_lifts_and_lifts_before_it_succeeds(stages):
+  args = stages.parse_args(["--task", "Disagg-Grasp-KukaAllegro-State", "--actions", "oracle",
+                            "--num-envs", str(EPISODES), "--objects", "1", "--seconds", str(SECONDS)])
+  r = stages.measure(args)
+  assert r["episodes"] == EPISODES
+  assert r["contact"] >= r["lift"] >= r["carry"] >= r["success"] > 0 and r["reach"] > 0, r
+  assert r["contact_s"] > 0 and r["highest_lift_m"] > args.lift_m, r
+  assert sum(p["share"] for p in r["phases"].values()) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("bad", [["--num-envs", "0"], ["--seconds", "0"], ["--action-noise", "-1"], ["--noise-correlation", "1"]])
+def test_bad_values_are_refused(stages, bad, capsys):
+  with pytest.raises(SystemExit):
+    stages.parse_args(bad)
+  assert bad[0] in capsys.readouterr().err
