@@ -8,8 +8,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 EPISODES = 3
-SECONDS = 5.0
-"""The scripted grasp's approach, descent, close and lift (4.1 s), and the object at the goal after them."""
+SECONDS = 9.0
+"""Within the 10 s episode: the scripted grasp's script (4.1 s), then the rate-limited palm carrying the object
+to the goal (at 5 s none was there yet)."""
 
 
 @pytest.fixture(scope="module")
