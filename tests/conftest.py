@@ -14,6 +14,20 @@ import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="session")
+def load_benchmark():
+  """Import a script of benchmarks/ by its name (they are scripts, not a package)."""
+  import importlib.util
+
+  def load(name: str):
+    spec = importlib.util.spec_from_file_location(name, _ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+  return load
+
+
+@pytest.fixture(scope="session")
 def envs():
   """Built grasp envs, one per (task, action, resolution), shared across tests (building costs seconds)."""
   from disagg.tasks import make_env, task_cfg

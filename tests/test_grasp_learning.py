@@ -2,24 +2,18 @@
 commands it launches parse with the real CLI and carry the protocol (per-group initial std, the big-batch
 update, the refresh, MLP-only networks), and its table keeps every reward term and the last iteration."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 import tyro
 
 from disagg.cli import COMMANDS, TYRO_FLAGS
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def protocol():
-  spec = importlib.util.spec_from_file_location("grasp_learning", ROOT / "benchmarks" / "grasp_learning.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
+def protocol(load_benchmark):
+  return load_benchmark("grasp_learning")
 
 
 def _parse(argv):

@@ -1,12 +1,8 @@
 """benchmarks/grasp_stages.py, where a grasp policy stops: the scripted grasp on the cube, domain randomization
 as trained at ADR level 0, gets through the stages in order, and its contact is the fingertips' on the object."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
 EPISODES = 3
 SECONDS = 9.0
 """Within the 10 s episode: the scripted grasp's script (4.1 s), then the rate-limited palm carrying the object
@@ -14,11 +10,8 @@ to the goal (at 5 s none was there yet)."""
 
 
 @pytest.fixture(scope="module")
-def stages():
-  spec = importlib.util.spec_from_file_location("grasp_stages", ROOT / "benchmarks" / "grasp_stages.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
+def stages(load_benchmark):
+  return load_benchmark("grasp_stages")
 
 
 def test_the_scripted_grasp_touches_before_it_lifts_and_lifts_before_it_succeeds(stages):
