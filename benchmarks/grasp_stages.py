@@ -105,8 +105,9 @@ def measure(args: argparse.Namespace) -> dict:
     closest = torch.where(now, torch.minimum(closest, d_hand), closest)
     highest = torch.where(now & (step >= settle_steps), torch.maximum(highest, lift), highest)
     reached["reach"] |= now & (d_hand <= args.reach_m)
-    reached["contact"] |= now & (force > args.contact_n)
-    touching += (now & (force > args.contact_n)).float()
+    pressing = now & (force > args.contact_n)
+    reached["contact"] |= pressing
+    touching += pressing.float()
     reached["lift"] |= now & (step >= settle_steps) & (lift >= args.lift_m)
     reached["carry"] |= now & (d_goal <= args.carry_m)
     reached["success"] |= live & batch.success  # the step's own flag, before any reset

@@ -10,7 +10,6 @@ import tyro
 from disagg.cli import COMMANDS, TYRO_FLAGS
 
 
-
 @pytest.fixture(scope="module")
 def protocol(load_benchmark):
   return load_benchmark("grasp_learning")

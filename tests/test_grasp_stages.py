@@ -24,7 +24,8 @@ def test_the_scripted_grasp_touches_before_it_lifts_and_lifts_before_it_succeeds
   assert sum(p["share"] for p in r["phases"].values()) == pytest.approx(1.0)
 
 
-@pytest.mark.parametrize("bad", [["--num-envs", "0"], ["--seconds", "0"], ["--action-noise", "-1"], ["--noise-correlation", "1"]])
+@pytest.mark.parametrize("bad", [["--num-envs", "0"], ["--seconds", "0"], ["--action-noise", "-1"],
+                                 ["--noise-correlation", "1"]])
 def test_bad_values_are_refused(stages, bad, capsys):
   with pytest.raises(SystemExit):
     stages.parse_args(bad)
