@@ -15,7 +15,9 @@ time in contact and the median highest lift. It also splits the steps by where t
 each one (far: hand beyond --reach-m; near: within it, object not lifted; lifted: --lift-m above rest, away
 from the goal; carry: within --carry-m of the goal) and prints each phase's share of steps and its mean
 reward per step, term by term (weighted, before mjlab's dt scaling): what a learner gains by moving from one
-phase to the next.
+phase to the next. With the palm actions it prints each phase's mean action too (clipped to [-1, 1], the palm
+box's x y z roll pitch yaw, then the synergies): whether a policy near the object closes its hand (power curl
+toward +1) and raises its palm (z toward +1), as the scripted grasp does.
 
   python benchmarks/grasp_stages.py --checkpoint docs/grasp_learning/run/last.pt --num-envs 16
   python benchmarks/grasp_stages.py --task Disagg-Grasp-KukaAllegro-State --actions oracle --num-envs 16
@@ -40,6 +42,8 @@ STAGES = ("reach", "contact", "lift", "carry", "success")
 PHASES = ("far", "near", "lifted", "carry")
 NOISE_DIMS = {"all": slice(None), "palm": slice(0, 6), "fingers": slice(6, None)}
 """--noise-dims -> the palm actions' dims it adds noise to (6 palm pose, then the 5 synergies)."""
+PALM_DIMS = ("x", "y", "z", "roll", "pitch", "yaw")
+"""The palm actions' first 6 dims (the commanded pose in its box); the synergies follow."""
 SETTLE_S = 1.0
 """The object's resting height is its lowest in the episode's first second (it is dropped onto the table)."""
 
@@ -51,6 +55,7 @@ def measure(args: argparse.Namespace) -> dict:
   from disagg.eval.play import Actor, build_view_env, check_view_cfg
   from disagg.rl.learner import correlated_noise
   from disagg.tasks.grasp import mdp
+  from disagg.tasks.grasp.actions import SYNERGY_NAMES
   from disagg.tasks.grasp.env_cfg import OBJECT_CONTACT_SENSOR
 
   cfg = EvalCfg(task=args.task, checkpoint=args.checkpoint, actions="policy" if args.checkpoint else args.actions,
@@ -75,6 +80,10 @@ def measure(args: argparse.Namespace) -> dict:
   terms = env.reward_manager.active_terms
   phase_reward = torch.zeros(len(PHASES), len(terms), device=device)  # summed weighted reward per step
   phase_steps = torch.zeros(len(PHASES), device=device)
+  dims = envs.spec.action_dim
+  action_names = PALM_DIMS + SYNERGY_NAMES if dims == len(PALM_DIMS) + len(SYNERGY_NAMES) else \
+      tuple(f"a{i}" for i in range(dims))
+  phase_action = torch.zeros(len(PHASES), dims, device=device)  # summed action ([-1, 1]) per step
   noise = torch.Generator(device=device).manual_seed(args.seed)
   if args.noise_dims != "all" and envs.spec.action_dim != 11:
     raise SystemExit(f"--noise-dims {args.noise_dims}: needs the palm actions (11 dims), not {envs.spec.action_dim}")
@@ -118,6 +127,7 @@ def measure(args: argparse.Namespace) -> dict:
       mask = now & (phase == k)
       phase_steps[k] += mask.sum()
       phase_reward[k] += rewards[mask].sum(dim=0)
+      phase_action[k] += action.clamp(-1.0, 1.0)[mask].sum(dim=0)
     live &= ~batch.done
     if not bool(live.any()):
       break
@@ -132,7 +142,9 @@ def measure(args: argparse.Namespace) -> dict:
           "contact_s": float(touching.median()) * env.step_dt,
           "phases": {p: {"share": float(phase_steps[k] / phase_steps.sum()),
                          **{t: float(phase_reward[k, i] / phase_steps[k]) if phase_steps[k] else None
-                            for i, t in enumerate(terms)}} for k, p in enumerate(PHASES)}}
+                            for i, t in enumerate(terms)}} for k, p in enumerate(PHASES)},
+          "actions": {p: {a: float(phase_action[k, i] / phase_steps[k]) if phase_steps[k] else None
+                          for i, a in enumerate(action_names)} for k, p in enumerate(PHASES)}}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -184,6 +196,10 @@ def main() -> None:
     cells = [f"{row[t]:.4f}" if row[t] is not None else "-" for t in terms]
     total = f"{sum(row[t] for t in terms):.4f}" if row[terms[0]] is not None else "-"
     print(f"| {name} | {row['share']:.2f} | {total} | " + " | ".join(cells) + " |")
+  names = list(next(iter(r["actions"].values())))
+  print("\nmean action per phase ([-1, 1]):\n| phase | " + " | ".join(names) + " |\n" + "|---" * (len(names) + 1) + "|")
+  for name, row in r["actions"].items():
+    print(f"| {name} | " + " | ".join(f"{v:+.2f}" if v is not None else "-" for v in row.values()) + " |")
 
 
 if __name__ == "__main__":
