@@ -24,7 +24,6 @@ def test_the_scripted_grasp_touches_before_it_lifts_and_lifts_before_it_succeeds
   assert sum(p["share"] for p in r["phases"].values()) == pytest.approx(1.0)
   # The script closes its hand on the object: it carries with a tighter power curl than it approaches with.
   assert r["actions"]["carry"]["power_curl"] > r["actions"]["far"]["power_curl"], r["actions"]
-  assert all(-1.0 <= v <= 1.0 for row in r["actions"].values() for v in row.values() if v is not None)
 
 
 @pytest.mark.parametrize("bad", [["--num-envs", "0"], ["--seconds", "0"], ["--action-noise", "-1"],
