@@ -80,13 +80,12 @@ def measure(args: argparse.Namespace) -> dict:
   terms = env.reward_manager.active_terms
   phase_reward = torch.zeros(len(PHASES), len(terms), device=device)  # summed weighted reward per step
   phase_steps = torch.zeros(len(PHASES), device=device)
-  dims = envs.spec.action_dim
-  action_names = PALM_DIMS + SYNERGY_NAMES if dims == len(PALM_DIMS) + len(SYNERGY_NAMES) else \
-      tuple(f"a{i}" for i in range(dims))
+  dims, palm_dims = envs.spec.action_dim, len(PALM_DIMS) + len(SYNERGY_NAMES)
+  action_names = PALM_DIMS + SYNERGY_NAMES if dims == palm_dims else tuple(f"a{i}" for i in range(dims))
   phase_action = torch.zeros(len(PHASES), dims, device=device)  # summed action ([-1, 1]) per step
   noise = torch.Generator(device=device).manual_seed(args.seed)
-  if args.noise_dims != "all" and envs.spec.action_dim != 11:
-    raise SystemExit(f"--noise-dims {args.noise_dims}: needs the palm actions (11 dims), not {envs.spec.action_dim}")
+  if args.noise_dims != "all" and dims != palm_dims:
+    raise SystemExit(f"--noise-dims {args.noise_dims}: needs the palm actions ({palm_dims} dims), not {dims}")
   noise_mask = torch.zeros(envs.spec.action_dim, device=device)  # [A] 1 where noise is added
   noise_mask[NOISE_DIMS[args.noise_dims]] = 1.0
   rho = args.noise_correlation
