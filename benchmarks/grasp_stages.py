@@ -86,7 +86,7 @@ def measure(args: argparse.Namespace) -> dict:
   noise = torch.Generator(device=device).manual_seed(args.seed)
   if args.noise_dims != "all" and dims != palm_dims:
     raise SystemExit(f"--noise-dims {args.noise_dims}: needs the palm actions ({palm_dims} dims), not {dims}")
-  noise_mask = torch.zeros(envs.spec.action_dim, device=device)  # [A] 1 where noise is added
+  noise_mask = torch.zeros(dims, device=device)  # [A] 1 where noise is added
   noise_mask[NOISE_DIMS[args.noise_dims]] = 1.0
   rho = args.noise_correlation
   drawn = None  # [N, A] this episode's noise so far (one episode per world: it never restarts)
@@ -122,11 +122,12 @@ def measure(args: argparse.Namespace) -> dict:
     phase = torch.where(d_goal <= args.carry_m, 3, torch.where((step >= settle_steps) & (lift >= args.lift_m), 2,
                         torch.where(d_hand <= args.reach_m, 1, 0)))  # [N]
     rewards = env.reward_manager._step_reward  # [N, terms] weight x value of this step (mjlab's, before dt)
+    applied = action.clamp(-1.0, 1.0)  # [N, A] as the action term reads it
     for k in range(len(PHASES)):
       mask = now & (phase == k)
       phase_steps[k] += mask.sum()
       phase_reward[k] += rewards[mask].sum(dim=0)
-      phase_action[k] += action.clamp(-1.0, 1.0)[mask].sum(dim=0)
+      phase_action[k] += applied[mask].sum(dim=0)
     live &= ~batch.done
     if not bool(live.any()):
       break
