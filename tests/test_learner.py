@@ -354,3 +354,30 @@ def test_data_parallel_learners_log_the_statistics_of_all_their_envs(run_ranks):
   means as one learner with all 8 (learner 0 alone would count half)."""
   outs, _ = run_ranks(DATA_PARALLEL, timeout=180)
   assert "the same statistics" in outs[0][0], outs[0][1][-3000:]
+
+
+@pytest.mark.parametrize("std_type", ["log", "scalar"])
+def test_reset_std_on_resume_restarts_only_the_std_from_its_initial_value(tmp_path, std_type):
+  cfg = LearnerCfg(ppo=PPOCfg(horizon=8, seq_len=4, num_minibatches=2, learning_rate=1e-2),
+                   model=small_model(std_type=std_type, init_log_std=-1.0))
+  first = Learner(MemoryEnvs(16, seed=3), cfg, "cpu", seed=7)
+  for _ in range(3):
+    first.iterate(4)
+  trained_std = first.policy.action_log_std().detach().clone()
+  assert not torch.allclose(trained_std, torch.full_like(trained_std, -1.0))  # the update moved it
+  first.save(tmp_path / "ckpt.pt")
+
+  kept = Learner(MemoryEnvs(16, seed=3), cfg, "cpu", seed=7)
+  kept.load(tmp_path / "ckpt.pt")
+  assert torch.equal(kept.policy.action_log_std(), trained_std)
+
+  reset_cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, reset_std_on_resume=True,
+                                                                 init_log_std=-0.5))
+  reset = Learner(MemoryEnvs(16, seed=3), reset_cfg, "cpu", seed=7)
+  reset.load(tmp_path / "ckpt.pt")
+  assert torch.allclose(reset.policy.action_log_std(), torch.full_like(trained_std, -0.5))
+  for (name, a), b in zip(kept.policy.state_dict().items(), reset.policy.state_dict().values()):
+    if name not in ("log_std", "std_param"):
+      assert torch.equal(a, b), name
+  assert reset.iteration == kept.iteration == 3
+  reset.iterate(4)  # and it trains on from there

@@ -58,6 +58,9 @@ class ModelCfg:
   init_log_std_dims: tuple[float, ...] = ()
   """Or one initial log std per action dim, in the action's order (the grasp's palm actions: 6 palm pose, then
   5 synergies); empty: `init_log_std` for every dim."""
+  reset_std_on_resume: bool = False
+  """On `--resume`, start the Gaussian's std again from `init_log_std(_dims)` instead of the checkpoint's: a
+  change of exploration mid-run (the rest resumes as saved; the run is then no longer the uninterrupted one)."""
   std_type: Literal["log", "scalar"] = "log"
   """What the Gaussian's learned std parameter is: its log (rl_games, DextrAH) or the std itself (rsl_rl's
   default, clamped at `MIN_STD`)."""
@@ -262,6 +265,14 @@ class Policy(nn.Module):
     self.critic_core = RecurrentCore(critic_in, cfg.critic_rnn_hidden, cfg.critic_rnn_layers)
     self.critic_mlp = mlp([self.critic_core.out_dim, *cfg.critic_mlp])
     self.value = nn.Linear(cfg.critic_mlp[-1] if cfg.critic_mlp else self.critic_core.out_dim, 1)
+
+  def set_log_std(self, log_std: torch.Tensor) -> None:
+    """Set the Gaussian's std to exp(`log_std`) [A], in whichever parameter `std_type` learns."""
+    with torch.no_grad():
+      if self.std_type == "log":
+        self.log_std.copy_(log_std)
+      else:
+        self.std_param.copy_(log_std.exp())
 
   def action_log_std(self) -> torch.Tensor:
     """[A] the Gaussian's log std, from whichever parameter `std_type` learns."""
