@@ -377,11 +377,11 @@ class Learner:
     self.ppo.load_state_dict(state["ppo"])
     self.iteration = restore_rng(state, self.generator, self.shuffle_generator)
     if self.cfg.model.reset_std_on_resume:
-      saved = self.policy.action_log_std().exp()
+      def stds() -> str:
+        return " ".join(f"{v:.3g}" for v in self.policy.action_log_std().exp().tolist())
+      saved = stds()
       self.policy.set_log_std(self.cfg.model.initial_log_std(self.envs.spec.action_dim).to(self.device))
-      print("[disagg] --learner.model.reset-std-on-resume: action std "
-            + " ".join(f"{v:.3g}" for v in saved.tolist()) + " -> "
-            + " ".join(f"{v:.3g}" for v in self.policy.action_log_std().exp().tolist()))
+      print(f"[disagg] --learner.model.reset-std-on-resume: action std {saved} -> {stds()}")
     # Env state and rollout carry belong to one process's envs: restored for a single learner only.
     if state["env"] is not None and hasattr(self.envs, "load_state_dict") and self.collective is None:
       self.envs.load_state_dict(state["env"])
