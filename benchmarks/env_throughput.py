@@ -16,6 +16,7 @@ ceiling a batched CPU simulator is judged against.
   python benchmarks/env_throughput.py --device cpu --num-envs 4 16 64 --steps 20
   python benchmarks/env_throughput.py --device cuda --num-envs 256 1024 4096 --steps 100
   python benchmarks/env_throughput.py --device cpu --num-envs 1 4 --variants State "Binpack30 State"
+  python benchmarks/env_throughput.py --device cpu --num-envs 64 128 --variants State --backends warp mujoco
 """
 
 from __future__ import annotations
@@ -41,7 +42,15 @@ VARIANTS = {
 """Name -> (task, resolution, objects per world: 0 for the grasp task's one, else the bin-packing scene's)."""
 SETTINGS = {"old": {"nconmax": 64, "njmax": 400, "jacobian": "auto", "cpu_graph": False},
             "new": {}}
-"""Name -> task-config overrides: 'old' the settings before CPU tuning, 'new' the device's defaults."""
+"""Name -> task-config overrides: 'old' the settings before CPU tuning, 'new' the device's defaults (both
+MuJoCo Warp); 'mujoco:K' (from `--backends mujoco --backend-threads K`) classic MuJoCo on K threads."""
+
+
+def settings_overrides(settings: str) -> dict:
+  """The task-config overrides of a settings name."""
+  if settings.startswith("mujoco:"):
+    return {"backend": "mujoco", "backend_threads": int(settings.split(":", 1)[1])}
+  return SETTINGS[settings]
 
 
 def _memory_bytes(device: str, peak: bool = False) -> int:
@@ -105,7 +114,7 @@ def worker(variant: str, num_envs: int, steps: int, warmup: int, device: str, se
     reset_peak()
   cfg = task_cfg(task)
   cfg.camera.resolution = resolution
-  for name, value in SETTINGS[settings].items():
+  for name, value in settings_overrides(settings).items():
     setattr(cfg, name, value)
   if objects:
     from disagg.tasks.grasp.binpack import make_default_scene
@@ -155,6 +164,11 @@ def main() -> None:
   parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS), metavar="V")
   parser.add_argument("--settings", nargs="+", default=["new"], choices=list(SETTINGS),
                       help="MuJoCo Warp settings: 'old' (before CPU tuning), 'new' (the device's defaults)")
+  parser.add_argument("--backends", nargs="+", default=["warp"], choices=["warp", "mujoco"],
+                      help="physics backends: 'warp' (under each --settings), 'mujoco' (classic MuJoCo, under each "
+                           "--backend-threads)")
+  parser.add_argument("--backend-threads", type=int, nargs="+", default=[1, 2],
+                      help="threads of the mujoco backend's pool, one point per count")
   parser.add_argument("--threads", type=int, default=1,
                       help="torch threads per point (1: one core, as a sim process of `disagg train` on a CPU)")
   parser.add_argument("--json", default=None, help="also write the results here")
@@ -173,9 +187,13 @@ def main() -> None:
   if len(set(args.num_envs)) < 2:
     parser.error(f"--num-envs {args.num_envs}: give at least two different world counts")
 
+  if "mujoco" in args.backends and any(k < 1 for k in args.backend_threads):
+    parser.error(f"--backend-threads {args.backend_threads}: each must be >= 1")
+  all_settings = ((args.settings if "warp" in args.backends else [])
+                  + ([f"mujoco:{k}" for k in args.backend_threads] if "mujoco" in args.backends else []))
   results = []
   for variant in args.variants:
-    for settings in args.settings:
+    for settings in all_settings:
       for n in args.num_envs:
         cmd = [sys.executable, __file__, "--device", args.device, "--steps", str(args.steps),
                "--warmup", str(args.warmup), "--threads", str(args.threads), "--worker", variant, str(n), settings]
@@ -185,7 +203,7 @@ def main() -> None:
           continue
         results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         r = results[-1]
-        print(f"  {variant:<18} {settings:<4} {n:>6} envs  {r['env_steps_per_s']:>10.1f} env-steps/s  "
+        print(f"  {variant:<18} {settings:<8} {n:>6} envs  {r['env_steps_per_s']:>10.1f} env-steps/s  "
               f"{r['memory_bytes'] / 2**20:>8.1f} MiB", file=sys.stderr, flush=True)
 
   print(f"\nenv throughput on {device} ({_hardware(device)}, torch threads {args.threads}), {datetime.date.today()}, "
@@ -196,7 +214,7 @@ def main() -> None:
         + classic + " |")
   print("|---" * (len(counts) + 4 + (2 if classic else 0)) + "|")
   for variant in args.variants:
-    for settings in args.settings:
+    for settings in all_settings:
       rows = {r["num_envs"]: r for r in results if r["variant"] == variant and r["settings"] == settings}
       if not rows:
         continue

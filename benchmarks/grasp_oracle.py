@@ -8,6 +8,7 @@ Prints the success fraction overall and per object family, and the env's own cou
 
   python benchmarks/grasp_oracle.py                       # all 140 objects, initial and terminal ranges
   python benchmarks/grasp_oracle.py --num-envs 12 --ranges initial
+  python benchmarks/grasp_oracle.py --ranges initial --backend mujoco    # on classic MuJoCo
 
 `--swap FIELD [FIELD ...]` gives the named randomization fields (`RandRanges`'s names) the other end's
 ranges: at `--ranges initial` those fields alone at their terminal ranges (which one defeats the grasp?), at
@@ -38,7 +39,8 @@ def swap_ranges(randomization, ranges: str, swap: tuple[str, ...]):
   return replace(base, **{name: getattr(other, name) for name in swap})
 
 
-def run(num_envs: int, ranges: str, seconds: float | None, seed: int, swap: tuple[str, ...] = ()) -> dict:
+def run(num_envs: int, ranges: str, seconds: float | None, seed: int, swap: tuple[str, ...] = (),
+        backend: str = "warp") -> dict:
   import torch
 
   from disagg.tasks import make_env, task_cfg
@@ -49,6 +51,7 @@ def run(num_envs: int, ranges: str, seconds: float | None, seed: int, swap: tupl
   name = "Disagg-Grasp-KukaAllegro-State"
   cfg = task_cfg(name)
   cfg.action = "palm"
+  cfg.backend = backend
   cfg.randomization.initial = swap_ranges(cfg.randomization, ranges, swap)  # what the env randomizes with
   oracle_cfg = OracleCfg()
   hold_s = cfg.rewards.hold_s = EVAL_HOLD_S
@@ -90,15 +93,18 @@ def main() -> None:
   parser.add_argument("--seconds", type=float, default=None,
                       help="seconds to run (default: the task's episode length, the time a policy has)")
   parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--backend", choices=("warp", "mujoco"), default="warp",
+                      help="the physics: MuJoCo Warp, or classic MuJoCo (`--env.backend mujoco`)")
   parser.add_argument("--swap", nargs="+", default=[], metavar="FIELD",
                       help="randomization fields given the other end's ranges (see above)")
   args = parser.parse_args()
   if args.num_envs < 1:
     raise SystemExit(f"--num-envs {args.num_envs}: must be >= 1")
-  print(f"[grasp_oracle] {args.num_envs} worlds, CPU, {platform.processor() or platform.machine()}")
+  print(f"[grasp_oracle] {args.num_envs} worlds, CPU, {platform.processor() or platform.machine()}, "
+        f"backend {args.backend}")
   for ranges in args.ranges:
     try:
-      r = run(args.num_envs, ranges, args.seconds, args.seed, tuple(args.swap))
+      r = run(args.num_envs, ranges, args.seconds, args.seed, tuple(args.swap), args.backend)
     except ValueError as err:
       raise SystemExit(str(err)) from None
     times = sorted(r["time_to_success"])

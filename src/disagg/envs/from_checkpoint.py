@@ -25,9 +25,10 @@ LAYOUT = {"camera.resolution": "--resolution", "action": "--action"}
 """Task knobs that decide what the policy reads or sends: a given value other than the checkpoint's is refused
 (flag named as the top-level one; `--env.camera.resolution` and `--env.action` say the same). The resolution
 only where the policy reads an image: a State policy's cameras are only filmed."""
-COMMAND_OWN = ("kind", "rewards.hold_s", "nconmax", "njmax", "jacobian", "cpu_graph")
+COMMAND_OWN = ("kind", "rewards.hold_s", "nconmax", "njmax", "jacobian", "cpu_graph", "backend", "backend_threads")
 """Task knobs never taken: the kind follows --task, the success hold is the command's own (eval's is 2 s), and
-the simulator's buffers, Jacobian and graphs are the device's (they change its speed, not its physics)."""
+the simulator's buffers, Jacobian, graphs and backend are the command's (a policy trained on MuJoCo Warp plays
+on classic MuJoCo and back: the same task, another engine)."""
 
 
 def task_cfg_from_dict(cls, d: dict):

@@ -51,8 +51,14 @@ POOLED_OVERFLOW = int(OverflowType.BROADPHASE | OverflowType.NARROWPHASE)
 
 def blown_up(env) -> tuple[torch.Tensor, torch.Tensor]:
   """([N] bool worlds whose physics state holds NaN or inf: mjlab's NaN guard test of qpos, qvel, qacc, the
-  warm start, sensors; [N] int32 MuJoCo Warp's overflow bits per world, which only a reset clears)."""
-  return NanGuard.detect_nans(env.sim.data), wp.to_torch(env.sim.wp_data.overflow)  # the flags, not a copy
+  warm start, sensors; under classic MuJoCo (`--env.backend mujoco`) also the worlds MuJoCo warned about;
+  [N] int32 MuJoCo Warp's overflow bits per world, which only a reset clears: zeros under classic MuJoCo,
+  whose arena grows with the step's contacts)."""
+  nonfinite = NanGuard.detect_nans(env.sim.data)
+  bad_worlds = getattr(env.sim, "bad_worlds", None)
+  if bad_worlds is not None:
+    return nonfinite | bad_worlds(), torch.zeros(env.num_envs, dtype=torch.int32)
+  return nonfinite, wp.to_torch(env.sim.wp_data.overflow)  # the flags, not a copy
 
 
 def overflowed_worlds(env, flags: torch.Tensor) -> torch.Tensor:

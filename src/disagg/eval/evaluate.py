@@ -118,7 +118,7 @@ def run_eval(cfg: EvalCfg) -> dict:
                 f"gravity {gravity:.3f} g" if gravity != 1.0 else f"demo starts {demo:.3f}")
   results = {
     "task": cfg.task, "source": f"{actor.kind} {cfg.checkpoint}" if policy else f"{cfg.actions} actions",
-    "curriculum": curriculum, "adr_progress": alpha, "randomization": task.randomization.enabled, "num_envs": n, "episodes": episodes,
+    "curriculum": curriculum, "backend": task.backend, "adr_progress": alpha, "randomization": task.randomization.enabled, "num_envs": n, "episodes": episodes,
     "episode_success_rate": successes / episodes, "episode_success_wilson_95": [lo, hi],
     "instant_success_rate": float(instant) / steps, "time_to_success_s": float(timed.sum()) / successes if successes else None,
     "per_object": [{"object": i, "episodes": e, "successes": s, "rate": s / e}
@@ -141,5 +141,6 @@ def run_eval(cfg: EvalCfg) -> dict:
         f"{results['instant_success_rate']:.3f}, time to success {'-' if tts is None else f'{tts:.2f} s'}")
   if envs.spec.num_objects:
     print(object_table_markdown(*rows, skip_empty=True))
-  print(f"[disagg] wrote {out / RESULTS}, {out / 'frames.png'} and {out / 'video.mp4'}")
+  pictures = f", {out / 'frames.png'} and {out / 'video.mp4'}" if recorder.enabled else ""
+  print(f"[disagg] wrote {out / RESULTS}{pictures}")
   return results

@@ -95,6 +95,11 @@ class Recorder:
 
   def __init__(self, cfg: ViewCfg, env, task) -> None:
     self.env, self.kind, self.fps = env, task.kind, cfg.video_fps
+    self.enabled = task.backend == "warp"
+    """Pictures need MuJoCo Warp's renderer; under --env.backend mujoco none are made (and that is said)."""
+    if not self.enabled:
+      print("[disagg] --env.backend mujoco: no frames.png or video.mp4 (cameras render through MuJoCo Warp; "
+            "play the checkpoint with --env.backend warp for pictures)", flush=True)
     self.near, self.far = task.camera.near, task.camera.far
     self.worlds = min(cfg.grid_worlds, cfg.num_envs)
     self.every = max(1, round(1.0 / (env.step_dt * cfg.video_fps)))
@@ -102,12 +107,14 @@ class Recorder:
     self.video: list[np.ndarray] = []
 
   def observe(self, step: int, obs) -> None:
-    if step % self.every == 0:
+    if self.enabled and step % self.every == 0:
       self.video.append(fr.upscale(_pictures(self.env, obs, self.kind, self.near, self.far, 1)[0], self.scale))
 
   def write(self, out: Path, obs) -> None:
     """frames.png (the worlds as `obs` shows them) and video.mp4 in `out`."""
     out.mkdir(parents=True, exist_ok=True)
+    if not self.enabled:
+      return
     tiles = [fr.upscale(p, self.scale) for p in _pictures(self.env, obs, self.kind, self.near, self.far, self.worlds)]
     fr.write_png(out / "frames.png", fr.grid(tiles, columns=min(4, self.worlds)))
     fr.write_video(out / "video.mp4", self.video, fps=self.fps)
@@ -137,7 +144,7 @@ def build_view_env(cfg: ViewCfg, task, play: bool):
   gets the unobserved viewer camera for the pictures."""
   from disagg.tasks import make_env
 
-  task.viewer_camera = task.kind == "state"
+  task.viewer_camera = task.kind == "state" and task.backend == "warp"
   device = resolve_device(cfg.device)
   print(f"[disagg] building {cfg.num_envs} worlds of {cfg.task} on {device} (MuJoCo Warp compiles its "
         "kernels on first use, then caches them)", flush=True)
@@ -185,5 +192,6 @@ def run_play(cfg: PlayCfg) -> dict[str, float]:
   print(f"[disagg] {cfg.task}: {cfg.num_envs} envs on {device}, {source}, {steps_per_s:,.1f} env-steps/s "
         f"(excluding the first step), success rate {success_rate:.3f} (object held within "
         f"{task.rewards.success_threshold} m of the goal for {hold} s at least once in {cfg.steps} steps)")
-  print(f"[disagg] wrote {out / 'frames.png'} and {out / 'video.mp4'}")
+  if recorder.enabled:
+    print(f"[disagg] wrote {out / 'frames.png'} and {out / 'video.mp4'}")
   return figures

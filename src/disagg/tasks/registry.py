@@ -5,6 +5,9 @@ from __future__ import annotations
 import copy
 from dataclasses import replace
 
+import torch
+
+from disagg.sim.backends import building_with
 from disagg.tasks.grasp import GraspEnv, GraspTaskCfg, make_env_cfg
 from disagg.tasks.quiet import building
 
@@ -37,13 +40,18 @@ def make_env(name: str, num_envs: int, device: str = "cpu", cfg: GraspTaskCfg | 
   cfg = copy.deepcopy(cfg) if cfg is not None else default
   if cfg.kind != default.kind:
     raise ValueError(f"task {name} has sensors '{default.kind}', the config given has '{cfg.kind}'")
-  with building():
+  cfg.check_backend()
+  if cfg.backend != "warp" and torch.device(device).type != "cpu":
+    raise ValueError(f"--env.backend {cfg.backend} on device {device!r}: classic MuJoCo steps on the CPU; use "
+                     "--device cpu for the sims (a learner on a GPU gets their data over the wire: --sims S)")
+  with building(), building_with(cfg.backend, threads=cfg.backend_threads):
     env_cfg = make_env_cfg(cfg, num_envs, play=play, env_offset=env_offset, device=device)
     env_cfg.seed = seed
     num_objects = len(env_cfg.scene.entities["object"].variants)
     adr = cfg if cfg.randomization.enabled and not play else None
     return GraspEnv(env_cfg, device=device, goal=cfg.table.goal, success_threshold=cfg.rewards.success_threshold,
-                    num_objects=num_objects, env_offset=env_offset, task=adr, cpu_graph=cfg.cpu_graph,
+                    num_objects=num_objects, env_offset=env_offset, task=adr,
+                    cpu_graph=cfg.cpu_graph and cfg.backend == "warp",
                     gravity_start=cfg.gravity_start, demo_starts=cfg.demo_starts,
                     demo_start_fraction=cfg.demo_start_fraction)
 

@@ -151,6 +151,14 @@ class PalmSynergyAction(DifferentialIKAction):
 
   cfg: PalmSynergyActionCfg
 
+  def _compute_jacobian(self) -> None:
+    """MuJoCo Warp's `jac` (mjlab's), or the simulation's own where it has one (classic MuJoCo's backend)."""
+    jac = getattr(self._env.sim, "jac", None)
+    if jac is None:
+      super()._compute_jacobian()
+    else:
+      jac(self._jacp_torch, self._jacr_torch, self._point_torch, self._body_id)
+
   def __init__(self, cfg: PalmSynergyActionCfg, env) -> None:
     super().__init__(cfg, env)
     palm, dev = cfg.palm, self.device

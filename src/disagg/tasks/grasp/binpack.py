@@ -187,6 +187,9 @@ class BinpackEnv(GraspEnv):
 
   def __init__(self, cfg, device: str, task: GraspTaskCfg, bin_cfg: BinCfg, num_objects: int,
                seed: int = 0) -> None:
+    if task.backend != "warp":
+      raise ValueError(f"--env.backend {task.backend}: bin packing films its table with the viewer camera, "
+                       "which MuJoCo Warp renders; use --env.backend warp")
     self.bin_cfg, self.num_slots = bin_cfg, num_objects
     self._table = task.table
     objects = load_objects(task.objects)

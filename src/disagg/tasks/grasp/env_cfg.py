@@ -178,6 +178,12 @@ class GraspTaskCfg:
   cpu_graph: bool = True
   """On CPU, replay MuJoCo Warp's step, forward, reset and render as captured Warp graphs: the same
   physics, bitwise, without Python launching each kernel."""
+  backend: Literal["warp", "mujoco"] = "warp"
+  """The physics: 'warp' (MuJoCo Warp, CPU or CUDA, all tasks) or 'mujoco' (classic MuJoCo on a CPU thread
+  pool via mjbatch; tasks without cameras: State)."""
+  backend_threads: int = 0
+  """Threads that step the worlds under --env.backend mujoco (0: the cores this process may use: its share
+  of the machine under `disagg train --sims`, OMP_NUM_THREADS)."""
 
   def __post_init__(self) -> None:
     if self.decimation < 1:
@@ -191,9 +197,20 @@ class GraspTaskCfg:
       raise ValueError(f"--env.gravity-start {self.gravity_start}: must lie in [0, 1] (a fraction of g)")
     if not 0.0 < self.demo_start_fraction <= 1.0:
       raise ValueError(f"--env.demo-start-fraction {self.demo_start_fraction}: must lie in (0, 1] (a share of resets)")
+    if self.backend not in ("warp", "mujoco"):
+      raise ValueError(f"--env.backend {self.backend!r}: must be one of warp, mujoco")
+    if self.backend_threads < 0:
+      raise ValueError(f"--env.backend-threads {self.backend_threads}: must be >= 1 (or 0: every core it may use)")
     for name in self.extra_obs:
       if name not in EXTRA_OBS:
         raise ValueError(f"--env.extra-obs {name}: must be among {', '.join(EXTRA_OBS)}")
+
+  def check_backend(self) -> None:
+    """Refuse, by name, what the chosen backend cannot run (called once the task's kind is settled)."""
+    cameras = self.camera_kinds + (("viewer",) if self.viewer_camera else ())
+    if self.backend == "mujoco" and cameras:
+      raise ValueError(f"--env.backend mujoco: the {self.kind} task renders cameras ({', '.join(cameras)}), "
+                       "which MuJoCo Warp draws from its own data; use --env.backend warp (State runs on either)")
 
   def emits(self, group: str) -> bool:
     """Whether the env has observation group `group` among those `extra_obs` may add."""
