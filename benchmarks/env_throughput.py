@@ -16,7 +16,7 @@ ceiling a batched CPU simulator is judged against.
   python benchmarks/env_throughput.py --device cpu --num-envs 4 16 64 --steps 20
   python benchmarks/env_throughput.py --device cuda --num-envs 256 1024 4096 --steps 100
   python benchmarks/env_throughput.py --device cpu --num-envs 1 4 --variants State "Binpack30 State"
-  python benchmarks/env_throughput.py --device cpu --num-envs 64 128 --variants State --backends warp mujoco
+  python benchmarks/env_throughput.py --device cpu --num-envs 64 128 --variants State --backends warp mujoco --threads 1 2
 """
 
 from __future__ import annotations
@@ -43,14 +43,15 @@ VARIANTS = {
 SETTINGS = {"old": {"nconmax": 64, "njmax": 400, "jacobian": "auto", "cpu_graph": False},
             "new": {}}
 """Name -> task-config overrides: 'old' the settings before CPU tuning, 'new' the device's defaults (both
-MuJoCo Warp); 'mujoco:K' (from `--backends mujoco --backend-threads K`) classic MuJoCo on K threads."""
+MuJoCo Warp); 'mujoco:K' (from `--backends mujoco --threads K`) classic MuJoCo on K threads."""
 
 
 def settings_overrides(settings: str) -> dict:
-  """The task-config overrides of a settings name."""
-  if settings.startswith("mujoco:"):
-    return {"backend": "mujoco", "backend_threads": int(settings.split(":", 1)[1])}
-  return SETTINGS[settings]
+  """The task-config overrides of a settings name ('NAME:K': K threads)."""
+  name, _, threads = settings.partition(":")
+  if name == "mujoco":
+    return {"backend": "mujoco", "backend_threads": int(threads)}
+  return SETTINGS[name]
 
 
 def _memory_bytes(device: str, peak: bool = False) -> int:
@@ -165,38 +166,35 @@ def main() -> None:
   parser.add_argument("--settings", nargs="+", default=["new"], choices=list(SETTINGS),
                       help="MuJoCo Warp settings: 'old' (before CPU tuning), 'new' (the device's defaults)")
   parser.add_argument("--backends", nargs="+", default=["warp"], choices=["warp", "mujoco"],
-                      help="physics backends: 'warp' (under each --settings), 'mujoco' (classic MuJoCo, under each "
-                           "--backend-threads)")
-  parser.add_argument("--backend-threads", type=int, nargs="+", default=[1, 2],
-                      help="threads of the mujoco backend's pool, one point per count")
-  parser.add_argument("--threads", type=int, default=1,
-                      help="torch threads per point (1: one core, as a sim process of `disagg train` on a CPU)")
+                      help="physics backends: 'warp' (MuJoCo Warp, under each --settings), 'mujoco' (classic MuJoCo)")
+  parser.add_argument("--threads", type=int, nargs="+", default=[1],
+                      help="threads per point, one point per count: torch's, and the mujoco backend's pool "
+                           "(MuJoCo Warp's CPU kernels run on one; 1: one core, as a sim of `disagg train`)")
   parser.add_argument("--json", default=None, help="also write the results here")
   parser.add_argument("--worker", nargs=3, metavar=("VARIANT", "NUM_ENVS", "SETTINGS"), help=argparse.SUPPRESS)
   args = parser.parse_args()
   device = "cuda:0" if args.device == "cuda" else args.device
 
-  if args.threads < 1:
-    parser.error(f"--threads {args.threads}: must be >= 1")
+  if any(k < 1 for k in args.threads):
+    parser.error(f"--threads {args.threads}: each must be >= 1")
   if args.worker:
     import torch
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads[0])
     print(json.dumps(worker(args.worker[0], int(args.worker[1]), args.steps, args.warmup, device, args.worker[2])))
     return
   if len(set(args.num_envs)) < 2:
     parser.error(f"--num-envs {args.num_envs}: give at least two different world counts")
 
-  if "mujoco" in args.backends and any(k < 1 for k in args.backend_threads):
-    parser.error(f"--backend-threads {args.backend_threads}: each must be >= 1")
-  all_settings = ((args.settings if "warp" in args.backends else [])
-                  + ([f"mujoco:{k}" for k in args.backend_threads] if "mujoco" in args.backends else []))
+  all_settings = ([f"{name}:{k}" for name in args.settings for k in args.threads] if "warp" in args.backends else [])
+  all_settings += [f"mujoco:{k}" for k in args.threads] if "mujoco" in args.backends else []
   results = []
   for variant in args.variants:
     for settings in all_settings:
       for n in args.num_envs:
         cmd = [sys.executable, __file__, "--device", args.device, "--steps", str(args.steps),
-               "--warmup", str(args.warmup), "--threads", str(args.threads), "--worker", variant, str(n), settings]
+               "--warmup", str(args.warmup), "--threads", settings.partition(":")[2], "--worker", variant, str(n),
+               settings]
         proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "MJLAB_WARP_QUIET": "1"})
         if proc.returncode != 0:
           print(f"{variant} x {n} ({settings}): failed\n{proc.stderr[-2000:]}", file=sys.stderr)
@@ -206,7 +204,7 @@ def main() -> None:
         print(f"  {variant:<18} {settings:<8} {n:>6} envs  {r['env_steps_per_s']:>10.1f} env-steps/s  "
               f"{r['memory_bytes'] / 2**20:>8.1f} MiB", file=sys.stderr, flush=True)
 
-  print(f"\nenv throughput on {device} ({_hardware(device)}, torch threads {args.threads}), {datetime.date.today()}, "
+  print(f"\nenv throughput on {device} ({_hardware(device)}), {datetime.date.today()}, settings:threads per row, "
         f"zero actions, palm action space, {args.steps} timed steps after {args.warmup} warm-up")
   counts = sorted(set(args.num_envs))
   classic = "" if args.device.startswith("cuda") else " | classic MuJoCo, 1 thread | best / classic"

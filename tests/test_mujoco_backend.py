@@ -65,7 +65,8 @@ def test_every_data_field_the_task_touches_is_kept(monkeypatch):
 def test_the_same_free_space_steps_as_warp_from_the_same_state(classic):
   """Same seed, so the same start; the same actions lift the palm away from the object for 80 steps: the
   arm and hand follow MuJoCo Warp within 1e-4 rad (float32 against float64), while the object resting on
-  the table (soft contacts: the engines' contact points differ) stays within 3 mm."""
+  the table (soft contacts: the engines' contact points differ) stays within 3 mm. The four worlds hold four
+  objects: without the variants' hulls and body boxes (`sim/variants.py`) the tall one sank 15 mm."""
   warp, _ = _env("warp")
   env, _ = classic
   env.reset()

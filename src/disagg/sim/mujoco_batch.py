@@ -31,6 +31,8 @@ from mjlab.entity.variants import VARIANT_DEPENDENT_FIELDS, build_variant_model
 from mjlab.sim import SimulationCfg
 from mjlab.utils.nan_guard import NanGuard
 
+from disagg.sim.variants import HULL_BODY, check_variants, variant_bvh, with_hulls
+
 DATA_FIELDS = ("qpos", "qvel", "qacc", "qacc_warmstart", "ctrl", "actuator_force", "xfrc_applied", "xpos",
                "xquat", "cvel", "subtree_com", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "sensordata",
                "cdof")
@@ -46,69 +48,6 @@ BAD_WARNINGS = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_INERTIA, mujoco.m
                                       mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC,
                                       mujoco.mjtWarning.mjWARN_BADCTRL))
 """MuJoCo warnings that mark a world as bad (all but the visual-geom buffer's)."""
-
-
-HULL_BODY = "disagg_mesh_hulls"
-"""A static body that holds one geom per mesh no geom of the compiled scene uses (the variant objects'
-meshes but the template's): MuJoCo compiles a mesh's convex hull only for a mesh a colliding geom uses, and
-collides a mesh geom through its hull, so without it a world holding another variant collides a mesh that
-has none (found: an object resting 1.5 cm into the table). Its geoms collide with nothing (their contact
-bits are cleared after compiling); the body is the last, so no other body's or geom's index moves."""
-
-
-def with_hulls(spec: mujoco.MjSpec) -> mujoco.MjSpec:
-  """A copy of `spec` in which every mesh is used by a colliding geom (on `HULL_BODY`), so each has a hull."""
-  spec = spec.copy()
-  used = {g.meshname for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH}
-  unused = [mesh.name for mesh in spec.meshes if mesh.name not in used]
-  if unused:
-    body = spec.worldbody.add_body(name=HULL_BODY, pos=(0.0, 0.0, -100.0))
-    for name in unused:
-      body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name, contype=1, conaffinity=1, group=5)
-  return spec
-
-
-def _box_in_body(aabb: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """The (low, high) corners [3] of the body-frame box around a geom's box `aabb` (centre, half sizes; geom
-  frame) placed at `pos`, `quat` in its body."""
-  signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T  # [8, 3]
-  corners = aabb[:3] + signs * aabb[3:]
-  rot = np.zeros(9)
-  mujoco.mju_quat2Mat(rot, quat)
-  world = corners @ rot.reshape(3, 3).T + pos
-  return world.min(0), world.max(0)
-
-
-def variant_bvh(model: mujoco.MjModel, per_world: dict[str, np.ndarray]) -> np.ndarray:
-  """[nbvh, 6] `bvh_aabb` that holds every world's geoms: classic MuJoCo culls a body's geoms by its
-  bounding-volume hierarchy, compiled for the template variant's meshes (MuJoCo Warp does not use it, so
-  mjlab's variants leave it alone, and mjbatch keeps it as asset data, one for all worlds); a world holding
-  a larger variant would miss contacts until the geom sinks into what it touches (found: 1.3 cm into the
-  table). A node of a body with variant geoms gets the box around its geom's boxes in every world (an
-  inner node: around all the body's geoms); a larger box culls less, never misses a contact, and each
-  geom's own per-world box and radius still cull exactly."""
-  nworld = per_world["geom_dataid"].shape[0]
-  low_all = model.bvh_aabb[:, :3] - model.bvh_aabb[:, 3:]
-  high_all = model.bvh_aabb[:, :3] + model.bvh_aabb[:, 3:]
-  touched = np.zeros(model.nbvh, dtype=bool)
-  varies = np.zeros(model.ngeom, dtype=bool)
-  for name in ("geom_dataid", "geom_size", "geom_aabb", "geom_pos", "geom_quat"):
-    values = per_world[name].reshape(nworld, model.ngeom, -1)
-    varies |= (values != values[:1]).any(axis=(0, 2))
-  for body in np.unique(model.geom_bodyid[varies]):
-    geoms = np.flatnonzero(model.geom_bodyid == body)
-    start, count = int(model.body_bvhadr[body]), int(model.body_bvhnum[body])
-    for w in range(nworld):
-      boxes = {int(g): _box_in_body(per_world["geom_aabb"][w, g].reshape(6), per_world["geom_pos"][w, g],
-                                    per_world["geom_quat"][w, g]) for g in geoms}
-      low = np.min([b[0] for b in boxes.values()], axis=0)
-      high = np.max([b[1] for b in boxes.values()], axis=0)
-      for node in range(start, start + count):
-        lo, hi = boxes.get(int(model.bvh_nodeid[node]), (low, high))
-        if not touched[node]:
-          low_all[node], high_all[node], touched[node] = lo, hi, True
-        low_all[node], high_all[node] = np.minimum(low_all[node], lo), np.maximum(high_all[node], hi)
-  return np.concatenate([(low_all + high_all) / 2, (high_all - low_all) / 2], axis=1)
 
 
 def available_threads() -> int:
@@ -185,7 +124,7 @@ class MujocoBatchSimulation:
         self._mj_model.geom_conaffinity[self._mj_model.geom_bodyid == hulls] = 0
       for name in (*VARIANT_DEPENDENT_FIELDS, "geom_dataid"):
         per_world[name] = getattr(result.wp_model, name).numpy().reshape(num_envs, *getattr(self._mj_model, name).shape)
-      self._check_variants(per_world["geom_dataid"])
+      check_variants(self._mj_model, per_world["geom_dataid"])
       self._mj_model.bvh_aabb[:] = variant_bvh(self._mj_model, per_world)
       self._world_to_variant = {prefix.rstrip("/"): torch.as_tensor(w2v, dtype=torch.long)
                                 for prefix, w2v in result.world_to_variant.items()}
@@ -204,6 +143,7 @@ class MujocoBatchSimulation:
     data = {name: self._bind(name) for name in DATA_FIELDS}
     self._data = _Fields("data", data, nworld=num_envs)
     self._model_fields: dict[str, torch.Tensor] = {}
+    self._template_fields: dict[str, torch.Tensor] = {}
     self._model = _Fields("model", self._model_fields, fallback=self._template_field, nworld=num_envs)
     for name, values in per_world.items():
       field = self._expand(name)
@@ -366,13 +306,16 @@ class MujocoBatchSimulation:
     return self._model_fields[name]
 
   def _template_field(self, name: str) -> torch.Tensor | None:
-    """A model field no world changes: the compiled model's, broadcast over the worlds (read-only)."""
-    if not hasattr(self._mj_model, name):
-      return None
-    value = torch.as_tensor(np.array(getattr(self._mj_model, name)))
-    if value.dtype == torch.float64:
-      value = value.float()
-    return value.unsqueeze(0).expand(self.num_envs, *value.shape)
+    """A model field no world changes: the compiled model's, broadcast over the worlds (read-only: a write
+    into the broadcast is an error); made once."""
+    if name not in self._template_fields:
+      if not hasattr(self._mj_model, name):
+        return None
+      value = torch.as_tensor(np.array(getattr(self._mj_model, name)))
+      if value.dtype == torch.float64:
+        value = value.float()
+      self._template_fields[name] = value.unsqueeze(0).expand(self.num_envs, *value.shape)
+    return self._template_fields[name]
 
   def _dof_chain(self, body: int) -> torch.Tensor:
     """[nv] float: 1 at the dofs that move `body` (its own and its ancestors'), as `mj_jac` walks them."""
@@ -385,15 +328,3 @@ class MujocoBatchSimulation:
       chain[dof] = 1.0
       dof = int(m.dof_parentid[dof])
     return chain
-
-  def _check_variants(self, dataid: np.ndarray) -> None:
-    """Refuse per-world meshes classic MuJoCo cannot hold: a mesh geom without a mesh in some world."""
-    mesh = self._mj_model.geom_type == mujoco.mjtGeom.mjGEOM_MESH
-    empty = (dataid[:, mesh] < 0)
-    if empty.any():
-      world, slot = map(int, np.argwhere(empty)[0])
-      geom = int(np.flatnonzero(mesh)[slot])
-      raise ValueError(f"--env.backend mujoco: world {world} has no mesh in geom "
-                       f"{mujoco.mj_id2name(self._mj_model, mujoco.mjtObj.mjOBJ_GEOM, geom)!r} (its object has "
-                       "fewer geoms than another); classic MuJoCo needs every world's objects to fill the same "
-                       "geoms: use --env.backend warp")
