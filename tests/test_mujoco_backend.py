@@ -202,3 +202,19 @@ def test_a_policy_trained_on_classic_mujoco_sims_evaluates_on_either_backend(tmp
     results = json.loads((out / "results.json").read_text())
     assert results["backend"] == backend and results["episodes"] == 2
   assert (tmp_path / "warp" / "frames.png").exists() and not (tmp_path / "mujoco" / "frames.png").exists()
+
+
+def test_both_backends_have_every_member_an_env_uses():
+  from disagg.sim.backends import SimulationBackend, backend_class
+
+  members = [name for name in dir(SimulationBackend) if not name.startswith("_")]
+  members += list(SimulationBackend.__annotations__)
+  assert {"data", "model", "step", "reset", "expand_model_fields", "num_envs"} <= set(members)
+  env, _ = _env("mujoco", num_envs=2, objects=1)
+  warp, _ = _env("warp", num_envs=2, objects=1)
+  for sim in (env.sim, warp.sim):
+    missing = [name for name in members if not hasattr(sim, name)]
+    assert not missing, (type(sim).__name__, missing)
+  assert backend_class("warp") is type(warp.sim) and backend_class("mujoco") is type(env.sim)
+  with pytest.raises(ValueError, match="--env.backend 'ode': must be one of warp, mujoco"):
+    backend_class("ode")
