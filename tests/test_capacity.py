@@ -329,3 +329,26 @@ def test_the_bin_packing_scene_costs_its_sims_more_per_world_and_the_figures_say
   assert Figures.from_json(binpack.to_json()) == binpack
   # (in one process the resident memory's slope is not the scene's: the plan's own children measure that)
   assert " in the bin-packing scene: 3 objects and a bin per world" in render([], binpack, NODE, "").splitlines()[0]
+
+
+def test_cpu_sims_free_every_gpu_to_learn_and_bound_the_rollout_by_their_rate():
+  """Sims on CPU cores (classic MuJoCo) hold no GPU bytes: with 8 of them every GPU learns, each holding what
+  a learner GPU of a split holds; their summed rate bounds the rollout when it is below the learners'."""
+  from disagg.capacity.plan import CpuSims
+
+  fig = figures(task="Disagg-Grasp-KukaAllegro-State")
+  rows = by_name(plan(fig, NODE, num_minibatches=4, costs=BARE, cpu=CpuSims(8, 500.0)))
+  assert rows["8cpu+4"].envs > rows["DP"].envs
+  assert 0 <= 2 * rows["2+2"].envs - rows["8cpu+4"].envs < 8  # 4 learner GPUs, rounded to whole sims
+  assert rows["8cpu+1"].steps_per_s == pytest.approx(1 / (1 / 4000 + 1 / 2000))  # 8 x 500 = the inference rate
+  assert rows["8cpu+4"].best and rows["8cpu+3"].refused  # 8 sims split over 3 learners unevenly
+  assert "--sims 2 --learners 4 --sim-devices cpu cpu" in rows["8cpu+4"].flags
+  assert rows["8cpu+4"].flags.endswith(f"--env.backend mujoco --num-envs {rows['8cpu+4'].envs // 8}")
+  slow = by_name(plan(fig, NODE, num_minibatches=4, costs=BARE, cpu=CpuSims(2, 100.0)))
+  assert slow["2cpu+2"].steps_per_s == pytest.approx(1 / (1 / 200 + 1 / 4000))
+  depth = by_name(plan(figures(task="Disagg-Grasp-KukaAllegro-Depth"), NODE, num_minibatches=4, costs=BARE,
+                       cpu=CpuSims(8, 500.0)))
+  assert "runs Disagg-Grasp-KukaAllegro-State, not Disagg-Grasp-KukaAllegro-Depth" in depth["8cpu+4"].refused
+  assert not depth["8cpu+4"].best
+  with pytest.raises(ValueError, match="--cpu-sim-steps-per-s 0: must be > 0 with --cpu-sims"):
+    CpuSims(4, 0.0)

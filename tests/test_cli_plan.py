@@ -130,3 +130,14 @@ def test_a_scene_that_cannot_be_built_is_refused_before_measuring(tmp_path, caps
   assert main(["plan", "--device", "cpu", *flags, "--save", str(save)]) == 2
   assert message in capsys.readouterr().err
   assert not save.exists()
+
+
+def test_cpu_sims_are_planned_beside_the_gpu_topologies(saved, tmp_path, capsys):
+  fig, _ = saved
+  state = tmp_path / "state.json"
+  state.write_text(json.dumps(dataclasses.replace(fig, task="Disagg-Grasp-KukaAllegro-State").to_json()))
+  assert main(["plan", "--from", str(state), "--cpu-sims", "8", "--cpu-sim-steps-per-s", "1300"]) == 0
+  out = capsys.readouterr().out
+  assert "CPU sims ('Ccpu+L' rows): 8 per node" in out and "| 8cpu+4 | 8 | 4 |" in out
+  assert main(["plan", "--from", str(state), "--cpu-sim-steps-per-s", "1300"]) == 2
+  assert "plans CPU sims only with --cpu-sims N" in capsys.readouterr().err

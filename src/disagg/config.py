@@ -324,6 +324,12 @@ class PlanCfg:
   """The two mini-batch env counts whose learner peak gives the per-env slope (best each >= 2 encoder chunks)."""
   sim_steps: int = 5
   """Timed simulator steps per world count (after 2 untimed)."""
+  cpu_sims: int = 0
+  """Also plan sim processes on each node's CPU cores stepping classic MuJoCo (--env.backend mujoco; the
+  State task), every GPU free to learn (0: none)."""
+  cpu_sim_steps_per_s: float = 0.0
+  """Env-steps/s of one of those CPU sim processes, needed with --cpu-sims (measured:
+  benchmarks/env_throughput.py --backends mujoco)."""
 
 
 @dataclass

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from disagg.capacity.measure import COSTLESS_FIELDS, measure_figures, model_key
-from disagg.capacity.plan import Figures, Node, Row, plan, render
+from disagg.capacity.plan import CpuSims, Figures, Node, Row, plan, render
 from disagg.config import BinpackCfg, PlanCfg, TaskSelect, resolve_device
 from disagg.rl.models import ModelCfg
 from disagg.rl.ppo import DEFAULT_NUM_MINIBATCHES
@@ -76,6 +76,9 @@ def plan_rows(cfg: PlanCfg) -> tuple[list[Row], Figures, Node, str]:
   """The plan's rows, the figures they rest on, the node and the mini-batch mode in words (and, with
   --save, the figures written)."""
   node = Node(cfg.gpus, cfg.gpu_memory * 1e9, cfg.nodes)
+  if cfg.cpu_sim_steps_per_s and not cfg.cpu_sims:
+    raise ValueError(f"--cpu-sim-steps-per-s {cfg.cpu_sim_steps_per_s:g}: plans CPU sims only with --cpu-sims N")
+  cpu = CpuSims(cfg.cpu_sims, cfg.cpu_sim_steps_per_s) if cfg.cpu_sims else None
   ppo = cfg.learner.ppo
   if ppo.num_minibatches is not None and ppo.minibatch_samples is not None:
     raise ValueError(f"--learner.ppo.num-minibatches {ppo.num_minibatches} with --learner.ppo.minibatch-samples "
@@ -87,14 +90,15 @@ def plan_rows(cfg: PlanCfg) -> tuple[list[Row], Figures, Node, str]:
   if ppo.minibatch_samples is not None:
     mode = (f"mini-batches of {ppo.minibatch_samples} samples ({ppo.minibatch_samples // max(ppo.horizon, 1)} envs: "
             f"the mini-batch peak is a fixed cost)")
-    rows = plan(fig, node, minibatch_samples=ppo.minibatch_samples, costs=cfg.overheads)
+    rows = plan(fig, node, minibatch_samples=ppo.minibatch_samples, costs=cfg.overheads, cpu=cpu)
   else:
     count = ppo.num_minibatches or DEFAULT_NUM_MINIBATCHES
     mode = f"{count} mini-batches per epoch (each 1/{count} of the envs: the mini-batch peak grows with them)"
-    rows = plan(fig, node, num_minibatches=count, costs=cfg.overheads)
+    rows = plan(fig, node, num_minibatches=count, costs=cfg.overheads, cpu=cpu)
   return rows, fig, node, mode
 
 
 def run_plan(cfg: PlanCfg) -> str:
   """The plan's table (and, with --save, the figures written)."""
-  return render(*plan_rows(cfg), costs=cfg.overheads)
+  cpu = CpuSims(cfg.cpu_sims, cfg.cpu_sim_steps_per_s) if cfg.cpu_sims else None
+  return render(*plan_rows(cfg), costs=cfg.overheads, cpu=cpu)

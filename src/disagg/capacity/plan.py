@@ -180,9 +180,9 @@ class Row:
   """One topology's capacity on the whole cluster."""
 
   name: str
-  """'DP' or 'S+L'."""
+  """'DP', 'S+L', or 'Ccpu+L' (C sims on CPU cores)."""
   sims: int
-  """Sim GPUs per node (0: data parallel)."""
+  """Sim GPUs per node (0: data parallel); for a 'Ccpu+L' row, sim processes on the node's CPU cores."""
   learners: int
   """Learner GPUs per node (every GPU for data parallel)."""
   envs: int
@@ -308,12 +308,75 @@ def row(fig: Figures, node: Node, sims: int, learners: int, num_minibatches: int
              flags and f"{flags} --num-envs {envs // sims}", refused)
 
 
+@dataclass(frozen=True)
+class CpuSims:
+  """Sim processes on a node's CPU cores, stepping classic MuJoCo (`--env.backend mujoco`)."""
+
+  count: int
+  """Sim processes per node."""
+  steps_per_s: float
+  """Env-steps/s of one of them (measured: `benchmarks/env_throughput.py --backends mujoco`)."""
+
+  def __post_init__(self) -> None:
+    if self.count < 1:
+      raise ValueError(f"--cpu-sims {self.count}: must be >= 1")
+    if not self.steps_per_s > 0:
+      raise ValueError(f"--cpu-sim-steps-per-s {self.steps_per_s:g}: must be > 0 with --cpu-sims (measure it with "
+                       "benchmarks/env_throughput.py --backends mujoco)")
+
+
+CPU_BACKEND_TASKS = ("Disagg-Grasp-KukaAllegro-State",)
+"""The tasks classic MuJoCo runs (no cameras)."""
+
+
+def cpu_row(fig: Figures, node: Node, cpu: CpuSims, learners: int, num_minibatches: int | None = None,
+            minibatch_samples: int | None = None, costs: GpuCosts | None = None) -> Row:
+  """`cpu.count` sims on each node's CPU cores and `learners` learner GPUs: the sims take no GPU memory
+  (their worlds live in host memory), so what the learner GPUs hold bounds the envs, and the sims' summed
+  rate or the learners' inference bounds the rollout."""
+  if not 1 <= learners <= node.gpus:
+    raise ValueError(f"{learners} learners: must lie in [1, {node.gpus}] (the node's GPUs)")
+  costs = costs if costs is not None else GpuCosts()
+  lfixed, lper, fewest = learner_costs(fig, num_minibatches, minibatch_samples)
+  m, nodes, sims = node.memory_bytes * (1 - costs.headroom), node.nodes, cpu.count
+  refused = ""
+  if fig.task not in CPU_BACKEND_TASKS:
+    refused = f"classic MuJoCo (--env.backend mujoco) runs {', '.join(CPU_BACKEND_TASKS)}, not {fig.task}"
+  elif sims % learners:
+    refused = f"{sims} CPU sims cannot be shared evenly by {learners} learners (each serves sims of its own)"
+  step = fewest if minibatch_samples is not None else 1
+  served = math.ceil(sims / learners)
+  on_learners = learners * _fits(m, *gpu_costs(fig, costs, "learner", lfixed, lper, served, learners * nodes), fewest)
+  envs = on_learners - on_learners % math.lcm(sims, learners * step)
+  rate = 0.0
+  if envs and fig.infer_steps_per_s > 0 and fig.update_steps_per_s > 0:
+    rollout = max(1.0 / (sims * cpu.steps_per_s), 1.0 / (learners * fig.infer_steps_per_s))
+    rate = 1.0 / (rollout + 1.0 / (learners * fig.update_steps_per_s))
+  limit = "learner GPUs" if envs else "learner GPUs: their fixed costs alone exceed them"
+  flags = ""
+  if not refused:
+    sim_devices, learner_devices = ("cpu",) * sims * nodes, tuple(f"cuda:{i}" for i in range(learners)) * nodes
+    cfg = TopologyCfg(sims=sims // learners, learners=learners * nodes, sim_devices=sim_devices,
+                      learner_devices=learner_devices)
+    try:  # what a launch checks: placement and the communication backend
+      backend(cfg, layout(cfg, num_gpus=node.gpus, device="cuda", ranks_per_node=sims + learners), sims + learners)
+    except ValueError as err:
+      refused = str(err)
+    else:
+      flags = (f"--sims {sims // learners} --learners {learners * nodes} --sim-devices {' '.join(sim_devices)} "
+               f"--learner-devices {' '.join(learner_devices)} --env.backend mujoco --num-envs {envs // sims}")
+  return Row(f"{sims}cpu+{learners}", sims, learners, envs * nodes, limit, rate * nodes, flags, refused)
+
+
 def plan(fig: Figures, node: Node, num_minibatches: int | None = None,
-         minibatch_samples: int | None = None, costs: GpuCosts | None = None) -> list[Row]:
-  """Data parallel on every GPU, then every split S + L <= G, with the best the runtime forms marked."""
+         minibatch_samples: int | None = None, costs: GpuCosts | None = None, cpu: CpuSims | None = None) -> list[Row]:
+  """Data parallel on every GPU, then every split S + L <= G, then (with `cpu`) the CPU sims beside every
+  learner count, with the best the runtime forms marked."""
   rows = [row(fig, node, 0, node.gpus, num_minibatches, minibatch_samples, costs)]
   rows += [row(fig, node, s, l, num_minibatches, minibatch_samples, costs)
            for s in range(1, node.gpus) for l in range(1, node.gpus - s + 1)]
+  if cpu is not None:
+    rows += [cpu_row(fig, node, cpu, l, num_minibatches, minibatch_samples, costs) for l in range(1, node.gpus + 1)]
   runnable = [r for r in rows if not r.refused]
   if runnable:
     best = max(runnable, key=lambda r: (r.envs, r.steps_per_s))
@@ -325,7 +388,8 @@ def _spread(values: list[float]) -> str:
   return f" (repeats {min(values) / MIB:.3f}-{max(values) / MIB:.3f})" if len(values) > 1 else ""
 
 
-def render(rows: list[Row], fig: Figures, node: Node, mode: str, costs: GpuCosts | None = None) -> str:
+def render(rows: list[Row], fig: Figures, node: Node, mode: str, costs: GpuCosts | None = None,
+           cpu: CpuSims | None = None) -> str:
   """The plan as a markdown table with what it rests on: where the figures were measured and every term."""
   costs = costs if costs is not None else GpuCosts()
   gib = 2 ** 30
@@ -348,6 +412,9 @@ def render(rows: list[Row], fig: Figures, node: Node, mode: str, costs: GpuCosts
            f"per GPU beyond the figures: CUDA context {costs.cuda_context_mib:g} MiB per process, NCCL "
            f"{costs.nccl_channel_mib:g} MiB x {costs.nccl_channels} channels per peer, allocator reserve {reserve}, "
            f"headroom {costs.headroom:.0%} of each GPU",
+           *([f"CPU sims ('Ccpu+L' rows): {cpu.count} per node on its CPU cores, classic MuJoCo (--env.backend "
+              f"mujoco), {cpu.steps_per_s:,.1f} env-steps/s each, their worlds in host memory (no GPU bytes)"]
+             if cpu is not None else []),
            "",
            "| topology | sims | learners | max envs | limited by | env-steps/s | disagg train flags | best |",
            "|---|---|---|---|---|---|---|---|"]
