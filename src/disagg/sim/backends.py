@@ -10,11 +10,12 @@ its registry and `building_with` its config field, and nothing else here changes
 from __future__ import annotations
 
 from contextlib import contextmanager
-from typing import Iterator, Literal, Protocol
+from typing import Iterator, Protocol
 
 import torch
 
-BackendName = Literal["warp", "mujoco"]
+BACKENDS = ("warp", "mujoco")
+"""The backends by name; `backend_class(name)` builds each."""
 
 
 class SimulationBackend(Protocol):
@@ -51,7 +52,7 @@ def backend_class(name: str) -> type:
   if name == "mujoco":
     from disagg.sim.mujoco_batch import MujocoBatchSimulation
     return MujocoBatchSimulation
-  raise ValueError(f"--env.backend {name!r}: must be one of warp, mujoco")
+  raise ValueError(f"--env.backend {name!r}: must be one of {', '.join(BACKENDS)}")
 
 
 @contextmanager

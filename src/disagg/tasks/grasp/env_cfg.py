@@ -24,6 +24,7 @@ from mjlab.scene import SceneCfg
 from mjlab.sensor import ContactMatch, ContactSensorCfg
 from mjlab.sim import MujocoCfg, SimulationCfg
 
+from disagg.sim.backends import BACKENDS
 from disagg.tasks.grasp import mdp
 from disagg.tasks.grasp.appearance import add_key_light, add_table, appearance_events, load_textures
 from disagg.tasks.grasp.actions import JointActionCfg, PalmActionCfg, joint_action_term, palm_action_term
@@ -197,8 +198,8 @@ class GraspTaskCfg:
       raise ValueError(f"--env.gravity-start {self.gravity_start}: must lie in [0, 1] (a fraction of g)")
     if not 0.0 < self.demo_start_fraction <= 1.0:
       raise ValueError(f"--env.demo-start-fraction {self.demo_start_fraction}: must lie in (0, 1] (a share of resets)")
-    if self.backend not in ("warp", "mujoco"):
-      raise ValueError(f"--env.backend {self.backend!r}: must be one of warp, mujoco")
+    if self.backend not in BACKENDS:
+      raise ValueError(f"--env.backend {self.backend!r}: must be one of {', '.join(BACKENDS)}")
     if self.backend_threads < 0:
       raise ValueError(f"--env.backend-threads {self.backend_threads}: must be >= 1 (or 0: every core it may use)")
     for name in self.extra_obs:
