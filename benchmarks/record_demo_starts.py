@@ -3,8 +3,10 @@
 The State task with palm actions, its randomization at ADR progress `--adr` (0: level 0, as a run starts,
 where every world of one object runs the same grasp; above 0, spawn poses, masses and gains vary, and so do
 the states), one episode per world (world i holds object i mod --objects). Each world's state is read at the
-end of the script's close (the hand closed on the object, still on the table: stage 'closed') and at each
-`--lift-at` seconds into the lift (stage 'lifted'); only
+end of the script's close (the hand closed on the object, still on the table: stage 'closed'), at each
+`--closing-at` seconds into the close (0: the open hand lowered around the object, before the fingers move:
+stage 'closing', where the policy itself must close) and at each `--lift-at` seconds into the lift (stage
+'lifted'); only
 worlds whose object then reaches the goal and is held there for the success hold keep their states, so
 every recorded state lies on a grasp that succeeds. Writes a small file (`DemoStarts`, with its source: this
 command, the date, the commit) that `disagg train --learner.curriculum.kind demo --env.demo-starts FILE`
@@ -52,12 +54,17 @@ def record(args: argparse.Namespace):
   for t in args.lift_at:
     if not 0 < t < oracle_cfg.lift_s:
       raise SystemExit(f"--lift-at {t}: must lie in (0, {oracle_cfg.lift_s}) s, within the script's lift")
+  for t in args.closing_at:
+    if not 0 <= t < oracle_cfg.close_s:
+      raise SystemExit(f"--closing-at {t}: must lie in [0, {oracle_cfg.close_s}) s, within the script's close")
+  opened_s = oracle_cfg.approach_s + oracle_cfg.descend_s
   env = make_env(name, args.num_envs, cfg=cfg, seed=args.seed)
   env.reset()
   oracle = GraspOracle(env, cfg.table.goal, oracle_cfg)
   worlds = torch.arange(args.num_envs, device=env.device)
-  at = {round(closed_s / env.step_dt): "closed"} | {round((closed_s + t) / env.step_dt): f"lifted {t}"
-                                                   for t in args.lift_at}
+  at = ({round((opened_s + t) / env.step_dt): f"closing {t}" for t in args.closing_at}
+        | {round(closed_s / env.step_dt): "closed"}
+        | {round((closed_s + t) / env.step_dt): f"lifted {t}" for t in args.lift_at})
   taken, rest = {}, None
   held = torch.zeros(args.num_envs)  # [N] s at the goal, this stay
   succeeded = torch.zeros(args.num_envs, dtype=torch.bool)
@@ -75,20 +82,22 @@ def record(args: argparse.Namespace):
         rest = taken["closed"]["object_pose"][:, 2].clone()
   if not bool(succeeded.any()):
     raise SystemExit(f"none of {args.num_envs} scripted grasps succeeded: nothing to record (more --num-envs?)")
-  rows = []  # (name, worlds): the closed hands of the grasps that succeeded, and their states lifted far enough
+  rows = []  # (name, worlds): the closing and closed hands of the grasps that succeeded, their states lifted far enough
   for when in at.values():
-    keep = succeeded if when == "closed" else succeeded & (taken[when]["object_pose"][:, 2] - rest >= args.min_lift)
+    keep = (succeeded & (taken[when]["object_pose"][:, 2] - rest >= args.min_lift) if when.startswith("lifted")
+            else succeeded)
     rows.append((when, keep.nonzero().squeeze(-1)))
   states = {k: torch.cat([taken[when][k][ids] for when, ids in rows]) for k in taken["closed"]}
   index = torch.cat([env.object_index.cpu()[ids] for _, ids in rows])
   stage = [when.split()[0] for when, ids in rows for _ in ids.tolist()]
-  ids = rows[0][1]
+  ids = succeeded.nonzero().squeeze(-1)
   command = (f"python benchmarks/record_demo_starts.py --out {args.out} --objects {args.objects} --num-envs "
-             f"{args.num_envs} --adr {args.adr} --lift-at {' '.join(map(str, args.lift_at))} --min-lift "
-             f"{args.min_lift} --jacobian {args.jacobian} --seed {args.seed}")  # every flag: it records the same again
+             f"{args.num_envs} --adr {args.adr} --closing-at {' '.join(map(str, args.closing_at))} --lift-at "
+             f"{' '.join(map(str, args.lift_at))} --min-lift {args.min_lift} --jacobian {args.jacobian} --seed {args.seed}")  # every flag: it records the same again
   source = {"command": command,
             "date": datetime.date.today().isoformat(), "commit": commit(), "task": name, "objects": args.objects,
-            "adr": args.adr, "closed_s": closed_s, "lifted_s": [closed_s + t for t in args.lift_at],
+            "adr": args.adr, "closing_s": [opened_s + t for t in args.closing_at], "closed_s": closed_s,
+            "lifted_s": [closed_s + t for t in args.lift_at],
             "worlds": args.num_envs, "kept": len(ids), "seed": args.seed, "jacobian": args.jacobian}
   demos = DemoStarts(states, index, stage, source)
   demos.save(args.out)
@@ -102,6 +111,9 @@ def main() -> None:
   parser.add_argument("--num-envs", type=int, default=16, help="worlds, one scripted grasp each")
   parser.add_argument("--adr", type=float, default=0.0,
                       help="ADR progress in [0, 1] of the randomization while recording (0: none, every world alike)")
+  parser.add_argument("--closing-at", type=float, nargs="*", default=[0.0, 0.4],
+                      help="seconds into the script's close at which 'closing' states are read (0: the open hand "
+                           "around the object; none: no such states)")
   parser.add_argument("--lift-at", type=float, nargs="+", default=[0.4, 0.7, 1.0],
                       help="seconds into the script's lift at which 'lifted' states are read")
   parser.add_argument("--min-lift", type=float, default=0.03,
@@ -115,7 +127,7 @@ def main() -> None:
   if not 0.0 <= args.adr <= 1.0:
     parser.error(f"--adr {args.adr}: must lie in [0, 1] (an ADR progress)")
   demos, rate = record(args)
-  counts = {s: demos.stage.count(s) for s in ("closed", "lifted")}
+  counts = {s: demos.stage.count(s) for s in ("closing", "closed", "lifted")}
   print(f"[record_demo_starts] {rate:.2f} of {args.num_envs} scripted grasps succeeded; wrote {len(demos)} states "
         f"({', '.join(f'{n} {s}' for s, n in counts.items())}) to {args.out}")
 
