@@ -22,6 +22,34 @@ def test_wilson_interval_matches_the_hand_computed_values():
     wilson_interval(11, 10)
 
 
+def test_frames_png_keeps_the_last_grid_before_a_shown_world_resets_not_the_reset(tmp_path):
+  from types import SimpleNamespace
+
+  import numpy as np
+  import torch
+
+  from disagg.eval.play import Recorder
+
+  cfg = SimpleNamespace(video_fps=30, grid_worlds=2, num_envs=3)
+  task = SimpleNamespace(kind="depth", backend="warp", camera=SimpleNamespace(near=0.1, far=2.0, size=(80, 60)))
+  recorder = Recorder(cfg, SimpleNamespace(step_dt=1 / 60), task)  # a frame every 2 steps
+
+  def obs(mm: int):
+    return {"depth": torch.full((3, 1, 60, 80), mm, dtype=torch.uint16)}
+
+  shown = lambda: recorder.grid[0][0, 0].copy()
+  recorder.observe(0, obs(500))
+  first = shown()
+  recorder.observe(1, obs(900))  # between frames: nothing taken
+  recorder.observe(2, obs(1000), stale=torch.tensor([False, False, True]))  # world 2 is not in the grid
+  middle = shown()
+  assert not np.array_equal(first, middle)
+  recorder.observe(4, obs(300), stale=torch.tensor([False, True, False]))  # a shown world reset: grid kept
+  assert np.array_equal(shown(), middle) and len(recorder.video) == 3
+  recorder.write(tmp_path, obs(300))
+  assert (tmp_path / "frames.png").stat().st_size > 0
+
+
 def test_eval_of_scripted_actions_succeeds_and_writes_results_frames_and_video(tmp_path, capsys):
   out = tmp_path / "oracle"
   # episodes long enough for the script (4.1 s) and the 2 s hold; world 2 holds the sphere, which it lifts

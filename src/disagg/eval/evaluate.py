@@ -92,12 +92,12 @@ def run_eval(cfg: EvalCfg) -> dict:
     batch = envs.step(actor(obs))
     actor.observe(batch)
     obs = batch.obs
-    recorder.observe(step, obs)
     instant += batch.success.sum()
     steps += n
     counted = batch.done & (ended < per_env)
     success = counted & batch.episode_success
     ended += counted
+    recorder.observe(step, obs, batch.done | (ended >= per_env))  # frames.png: the counted episodes, not a reset
     held += success
     timed += torch.where(success, batch.episode_time_to_success, 0.0)
     objects[0].index_add_(0, batch.object_index, counted.long())

@@ -105,17 +105,29 @@ class Recorder:
     self.every = max(1, round(1.0 / (env.step_dt * cfg.video_fps)))
     self.scale = max(1, 240 // task.camera.size[1])
     self.video: list[np.ndarray] = []
+    self.grid: list[np.ndarray] | None = None
+    """The grid worlds' pictures frames.png shows (see `observe`)."""
 
-  def observe(self, step: int, obs) -> None:
-    if self.enabled and step % self.every == 0:
-      self.video.append(fr.upscale(_pictures(self.env, obs, self.kind, self.near, self.far, 1)[0], self.scale))
+  def observe(self, step: int, obs, stale: torch.Tensor | None = None) -> None:
+    """Every `every` steps a video frame of world 0 and the grid worlds' pictures; the grid is kept for
+    frames.png only when none of its worlds is `stale` ([N] bool: just reset, or past its counted episodes),
+    so frames.png shows the episodes, not the resets that end them."""
+    if not self.enabled or step % self.every:
+      return
+    pictures = _pictures(self.env, obs, self.kind, self.near, self.far, self.worlds)
+    self.video.append(fr.upscale(pictures[0], self.scale))
+    if stale is None or not bool(stale[: self.worlds].any()):
+      self.grid = pictures
 
   def write(self, out: Path, obs) -> None:
-    """frames.png (the worlds as `obs` shows them) and video.mp4 in `out`."""
+    """frames.png (the grid worlds at the last frame `observe` kept, else as `obs` shows them) and video.mp4
+    in `out`."""
     out.mkdir(parents=True, exist_ok=True)
     if not self.enabled:
       return
-    tiles = [fr.upscale(p, self.scale) for p in _pictures(self.env, obs, self.kind, self.near, self.far, self.worlds)]
+    pictures = self.grid if self.grid is not None else _pictures(self.env, obs, self.kind, self.near, self.far,
+                                                                 self.worlds)
+    tiles = [fr.upscale(p, self.scale) for p in pictures]
     fr.write_png(out / "frames.png", fr.grid(tiles, columns=min(4, self.worlds)))
     fr.write_video(out / "video.mp4", self.video, fps=self.fps)
 
@@ -175,7 +187,7 @@ def run_play(cfg: PlayCfg) -> dict[str, float]:
     obs = batch.obs
     succeeded |= batch.episode_success
     warm_steps += 1
-    recorder.observe(step, obs)
+    recorder.observe(step, obs, batch.done)
   if device.startswith("cuda"):
     torch.cuda.synchronize()
   elapsed = time.perf_counter() - start if start is not None else float("nan")
