@@ -2,19 +2,20 @@
 
 The State task with palm actions, its randomization at ADR progress `--adr` (0: level 0, as a run starts,
 where every world of one object runs the same grasp; above 0, spawn poses, masses and gains vary, and so do
-the states), one episode per world (world i holds object i mod --objects). Each world's state is read at the
-end of the script's close (the hand closed on the object, still on the table: stage 'closed'), at each
-`--closing-at` seconds into the close (0: the open hand lowered around the object, before the fingers move:
-stage 'closing', where the policy itself must close) and at each `--lift-at` seconds into the lift (stage
-'lifted'); only
-worlds whose object then reaches the goal and is held there for the success hold keep their states, so
-every recorded state lies on a grasp that succeeds. Writes a small file (`DemoStarts`, with its source: this
+the states), one episode per world (world i holds object i mod --objects). Each world's state is read at each
+`--descend-at` seconds into the script's descent (0: the open hand above the object, where the approach
+ends: stage 'descending'), at each `--closing-at` seconds into its close (0: the open hand lowered around
+the object, before the fingers move: stage 'closing', where the policy itself must close), at the close's
+end (the hand closed on the object, still on the table: stage 'closed') and at each `--lift-at` seconds
+into the lift (stage 'lifted'); only worlds whose object then reaches the goal and is held there for the
+success hold keep their states, so every recorded state lies on a grasp that succeeds. Writes a small file (`DemoStarts`, with its source: this
 command, the date, the commit) that `disagg train --learner.curriculum.kind demo --env.demo-starts FILE`
 reads. The physics runs with a dense constraint Jacobian by default (`--jacobian`): on CPU the sparse one
 that training defaults to rounds differently, and the scripted grasp then drops the cuboid at 7 cm in every
 (lockstep) world (docs/benchmarks.md); the states are of the same model either way.
 
-  python benchmarks/record_demo_starts.py --objects 1 --num-envs 16 --adr 0.2 --out examples/demo_starts/cuboid.pt
+  python benchmarks/record_demo_starts.py --objects 1 --num-envs 16 --adr 0.2 --descend-at 0.0 0.4 \
+    --out examples/demo_starts/cuboid_descending.pt
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ def record(args: argparse.Namespace):
   for t in args.lift_at:
     if not 0 < t < oracle_cfg.lift_s:
       raise SystemExit(f"--lift-at {t}: must lie in (0, {oracle_cfg.lift_s}) s, within the script's lift")
+  for t in args.descend_at:
+    if not 0 <= t < oracle_cfg.descend_s:
+      raise SystemExit(f"--descend-at {t}: must lie in [0, {oracle_cfg.descend_s}) s, within the script's descent")
   for t in args.closing_at:
     if not 0 <= t < oracle_cfg.close_s:
       raise SystemExit(f"--closing-at {t}: must lie in [0, {oracle_cfg.close_s}) s, within the script's close")
@@ -62,7 +66,8 @@ def record(args: argparse.Namespace):
   env.reset()
   oracle = GraspOracle(env, cfg.table.goal, oracle_cfg)
   worlds = torch.arange(args.num_envs, device=env.device)
-  at = ({round((opened_s + t) / env.step_dt): f"closing {t}" for t in args.closing_at}
+  at = ({round((oracle_cfg.approach_s + t) / env.step_dt): f"descending {t}" for t in args.descend_at}
+        | {round((opened_s + t) / env.step_dt): f"closing {t}" for t in args.closing_at}
         | {round(closed_s / env.step_dt): "closed"}
         | {round((closed_s + t) / env.step_dt): f"lifted {t}" for t in args.lift_at})
   taken, rest = {}, None
@@ -82,7 +87,7 @@ def record(args: argparse.Namespace):
         rest = taken["closed"]["object_pose"][:, 2].clone()
   if not bool(succeeded.any()):
     raise SystemExit(f"none of {args.num_envs} scripted grasps succeeded: nothing to record (more --num-envs?)")
-  rows = []  # (name, worlds): the closing and closed hands of the grasps that succeeded, their states lifted far enough
+  rows = []  # (name, worlds): every state of the grasps that succeeded, of 'lifted' those lifted far enough
   for when in at.values():
     keep = (succeeded & (taken[when]["object_pose"][:, 2] - rest >= args.min_lift) if when.startswith("lifted")
             else succeeded)
@@ -90,13 +95,17 @@ def record(args: argparse.Namespace):
   states = {k: torch.cat([taken[when][k][ids] for when, ids in rows]) for k in taken["closed"]}
   index = torch.cat([env.object_index.cpu()[ids] for _, ids in rows])
   stage = [when.split()[0] for when, ids in rows for _ in ids.tolist()]
-  ids = succeeded.nonzero().squeeze(-1)
+  ids = succeeded.nonzero().squeeze(-1)  # the grasps whose states are kept
+  times = lambda ts: " ".join(map(str, ts))
   command = (f"python benchmarks/record_demo_starts.py --out {args.out} --objects {args.objects} --num-envs "
-             f"{args.num_envs} --adr {args.adr} --closing-at {' '.join(map(str, args.closing_at))} --lift-at "
-             f"{' '.join(map(str, args.lift_at))} --min-lift {args.min_lift} --jacobian {args.jacobian} --seed {args.seed}")  # every flag: it records the same again
+             f"{args.num_envs} --adr {args.adr} --descend-at {times(args.descend_at)} --closing-at "
+             f"{times(args.closing_at)} --lift-at {times(args.lift_at)} --min-lift {args.min_lift} --jacobian "
+             f"{args.jacobian} --seed {args.seed}")  # every flag: it records the same again
   source = {"command": command,
             "date": datetime.date.today().isoformat(), "commit": commit(), "task": name, "objects": args.objects,
-            "adr": args.adr, "closing_s": [opened_s + t for t in args.closing_at], "closed_s": closed_s,
+            "adr": args.adr,
+            "descending_s": [oracle_cfg.approach_s + t for t in args.descend_at],
+            "closing_s": [opened_s + t for t in args.closing_at], "closed_s": closed_s,
             "lifted_s": [closed_s + t for t in args.lift_at],
             "worlds": args.num_envs, "kept": len(ids), "seed": args.seed, "jacobian": args.jacobian}
   demos = DemoStarts(states, index, stage, source)
@@ -111,6 +120,9 @@ def main() -> None:
   parser.add_argument("--num-envs", type=int, default=16, help="worlds, one scripted grasp each")
   parser.add_argument("--adr", type=float, default=0.0,
                       help="ADR progress in [0, 1] of the randomization while recording (0: none, every world alike)")
+  parser.add_argument("--descend-at", type=float, nargs="*", default=[],
+                      help="seconds into the script's descent at which 'descending' states are read (0: the open "
+                           "hand above the object; none by default)")
   parser.add_argument("--closing-at", type=float, nargs="*", default=[0.0, 0.4],
                       help="seconds into the script's close at which 'closing' states are read (0: the open hand "
                            "around the object; none: no such states)")
@@ -127,7 +139,7 @@ def main() -> None:
   if not 0.0 <= args.adr <= 1.0:
     parser.error(f"--adr {args.adr}: must lie in [0, 1] (an ADR progress)")
   demos, rate = record(args)
-  counts = {s: demos.stage.count(s) for s in ("closing", "closed", "lifted")}
+  counts = {s: demos.stage.count(s) for s in ("descending", "closing", "closed", "lifted")}
   print(f"[record_demo_starts] {rate:.2f} of {args.num_envs} scripted grasps succeeded; wrote {len(demos)} states "
         f"({', '.join(f'{n} {s}' for s, n in counts.items())}) to {args.out}")
 

@@ -26,13 +26,13 @@ def demo_file(tmp_path_factory, load_benchmark):
   """The recorder's file from two scripted grasps of the cuboid."""
   recorder = load_benchmark("record_demo_starts")
   out = tmp_path_factory.mktemp("demos") / "cuboid.pt"
-  args = recorder.argparse.Namespace(out=out, objects=1, num_envs=RECORD_WORLDS, adr=0.0, closing_at=[0.0, 0.4],
+  args = recorder.argparse.Namespace(out=out, objects=1, num_envs=RECORD_WORLDS, adr=0.0, descend_at=[0.4], closing_at=[0.0, 0.4],
                                      lift_at=[0.4, 0.7], min_lift=0.03, seed=0, jacobian="dense")
   demos, rate = recorder.record(args)
-  assert rate > 0 and set(demos.stage) == {"closing", "closed", "lifted"}
+  assert rate > 0 and set(demos.stage) == {"descending", "closing", "closed", "lifted"}
   kept = demos.source["kept"]
   assert demos.stage.count("closed") == kept and demos.stage.count("closing") == 2 * kept
-  assert len(demos) <= 5 * kept
+  assert demos.stage.count("descending") == kept and len(demos) <= 6 * kept
   return out
 
 
@@ -41,7 +41,7 @@ def test_the_recorder_keeps_closing_closed_and_lifted_states_of_successful_grasp
   from disagg.tasks.grasp.robot import HAND_JOINTS
 
   demos = DemoStarts.load(demo_file, num_objects=1)
-  stage = {s: torch.tensor([t == s for t in demos.stage]) for s in ("closing", "closed", "lifted")}
+  stage = {s: torch.tensor([t == s for t in demos.stage]) for s in ("descending", "closing", "closed", "lifted")}
   z = demos.states["object_pose"][:, 2]
   # the lifted states hold the object above where it closed (one object, no randomization: every world alike)
   assert stage["lifted"].any() and (z[stage["lifted"]] >= z[stage["closed"]].max() + 0.03 - 1e-4).all()
@@ -49,6 +49,9 @@ def test_the_recorder_keeps_closing_closed_and_lifted_states_of_successful_grasp
   hand = demos.states["joint_pos"][:, -len(HAND_JOINTS):]
   grip = hand[stage["closed"]].mean(dim=0)
   assert (hand[stage["closing"]] - grip).norm(dim=-1).max() > (hand[stage["closed"]] - grip).norm(dim=-1).max() + 0.1
+  # the descending hand is still above where it closes
+  palm_z = demos.states["palm_pos"][:, 2]
+  assert (palm_z[stage["descending"]] > palm_z[stage["closing"]].max() + 0.01).all()
   assert {k: v.shape[1] for k, v in demos.states.items()} == SIZES
   assert demos.source["command"].startswith("python benchmarks/record_demo_starts.py")
   assert demos.source["task"] == STATE and demos.source["objects"] == 1 and demos.source["date"]

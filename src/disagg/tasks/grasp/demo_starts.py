@@ -1,6 +1,6 @@
 """Start states recorded from the scripted grasp: the demo-start curriculum's episodes begin with the open hand
-lowered around the object or closing on it, or with the object already in the closed hand, on the table or
-lifted, so that the policy meets the close and the critic sees what a lift is worth.
+above the object or lowered around it, closing on it, or with the object already in the closed hand, on the
+table or lifted, so that the policy meets the descent and the close and the critic sees what a lift is worth.
 
 A file holds S states, each the robot's joint positions and velocities, the object's pose and velocity (env
 frame), the palm controller's state (its tracked palm pose and finger targets: the grip the hand was
@@ -33,8 +33,9 @@ class DemoStarts:
   object_index: torch.Tensor
   """[S] int64 the object (of the procedural set) each state holds."""
   stage: list[str]
-  """[S] where each state was taken: 'closing' (the hand open around the object or closing on it), 'closed'
-  (hand closed on the object, on the table) or 'lifted'."""
+  """[S] where each state was taken: 'descending' (the open hand above the object or lowering onto it),
+  'closing' (the hand open around the object or closing on it), 'closed' (hand closed on the object, on the
+  table) or 'lifted'."""
   source: dict
   """Where they came from: the command, date, commit, task, objects and ranges of the recording."""
 
