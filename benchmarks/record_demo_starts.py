@@ -1,21 +1,23 @@
 """Record start states for the demo-start curriculum from the scripted grasp (tasks/grasp/oracle.py).
 
-The State task with palm actions, its randomization at ADR progress `--adr` (0: level 0, as a run starts,
-where every world of one object runs the same grasp; above 0, spawn poses, masses and gains vary, and so do
-the states), one episode per world (world i holds object i mod --objects). Each world's state is read at each
-`--descend-at` seconds into the script's descent (0: the open hand above the object, where the approach
-ends: stage 'descending'), at each `--closing-at` seconds into its close (0: the open hand lowered around
-the object, before the fingers move: stage 'closing', where the policy itself must close), at the close's
-end (the hand closed on the object, still on the table: stage 'closed') and at each `--lift-at` seconds
-into the lift (stage 'lifted'); only worlds whose object then reaches the goal and is held there for the
-success hold keep their states, so every recorded state lies on a grasp that succeeds. Writes a small file (`DemoStarts`, with its source: this
-command, the date, the commit) that `disagg train --learner.curriculum.kind demo --env.demo-starts FILE`
-reads. The physics runs with a dense constraint Jacobian by default (`--jacobian`): on CPU the sparse one
-that training defaults to rounds differently, and the scripted grasp then drops the cuboid at 7 cm in every
-(lockstep) world (docs/benchmarks.md); the states are of the same model either way.
+The State task with palm actions, its randomization at ADR progress `--adr` (0: level 0, as a run starts, where
+every world of one object runs the same grasp; above 0, spawn poses, masses and gains vary, and so do the
+states), one episode per world (world i holds object i mod --objects). Each world's state is read at each
+`--descend-at` seconds into the script's descent (0: the open hand above the object, where the approach ends:
+stage 'descending'), at each `--closing-at` seconds into its close (0: the open hand lowered around the object,
+before the fingers move: stage 'closing', where the policy itself must close), at the close's end (the hand
+closed on the object, still on the table: stage 'closed') and at each `--lift-at` seconds into the lift (stage
+'lifted'; past the lift's end the object is held at the goal); only worlds whose object then reaches the goal
+and is held there for the success hold keep their states, so every recorded state lies on a grasp that
+succeeds. Writes a small file (`DemoStarts`, with its source: this command, the date, the commit) that `disagg
+train --learner.curriculum.kind demo --env.demo-starts FILE` reads. The physics runs with a dense constraint
+Jacobian by default (`--jacobian`): on CPU the sparse one that training defaults to rounds differently, and the
+scripted grasp then drops the cuboid at 7 cm in every (lockstep) world (docs/benchmarks.md); the states are of
+the same model either way.
 
   python benchmarks/record_demo_starts.py --objects 1 --num-envs 16 --adr 0.2 --descend-at 0.0 0.4 \
-    --out examples/demo_starts/cuboid_descending.pt
+    --lift-at 0.4 0.7 1.0 1.3 1.7 2.5
+    --out examples/demo_starts/cuboid_to_goal.pt
 """
 
 from __future__ import annotations
@@ -53,8 +55,9 @@ def record(args: argparse.Namespace):
   oracle_cfg = OracleCfg()
   closed_s = oracle_cfg.approach_s + oracle_cfg.descend_s + oracle_cfg.close_s
   for t in args.lift_at:
-    if not 0 < t < oracle_cfg.lift_s:
-      raise SystemExit(f"--lift-at {t}: must lie in (0, {oracle_cfg.lift_s}) s, within the script's lift")
+    if not 0 < t < oracle_cfg.lift_s + hold_s:
+      raise SystemExit(f"--lift-at {t}: must lie in (0, {oracle_cfg.lift_s + hold_s}) s, within the script's lift "
+                       f"({oracle_cfg.lift_s} s) and its hold at the goal ({hold_s} s)")
   for t in args.descend_at:
     if not 0 <= t < oracle_cfg.descend_s:
       raise SystemExit(f"--descend-at {t}: must lie in [0, {oracle_cfg.descend_s}) s, within the script's descent")
