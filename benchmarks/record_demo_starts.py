@@ -16,7 +16,7 @@ scripted grasp then drops the cuboid at 7 cm in every (lockstep) world (docs/ben
 the same model either way.
 
   python benchmarks/record_demo_starts.py --objects 1 --num-envs 16 --adr 0.2 --descend-at 0.0 0.4 \
-    --lift-at 0.4 0.7 1.0 1.3 1.7 2.5
+    --lift-at 0.4 0.7 1.0 1.3 1.7 2.5 \
     --out examples/demo_starts/cuboid_to_goal.pt
 """
 
