@@ -46,11 +46,20 @@ palm height minus the palm's (how far the pose controller lags) and the palm's a
 object:
 
   python benchmarks/grasp_stages.py --actions oracle --critic out/grasp_learning/run/last.pt --num-envs 16
+
+`--demo-starts FILE` starts every episode from the file's recorded states (benchmarks/record_demo_starts.py;
+`--demo-stage` picks one stage of them: descending, closing, closed or lifted) instead of the task's reset,
+as the demo-start curriculum does: how far a policy gets from each step of the scripted grasp. The summary's
+median closest object-to-goal distance says how near the goal a lifted object was carried:
+
+  python benchmarks/grasp_stages.py --checkpoint out/grasp_learning/run/last.pt --num-envs 16 \
+      --demo-starts examples/demo_starts/cuboid_to_goal.pt --demo-stage closing
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 from pathlib import Path
 
 import torch
@@ -64,6 +73,8 @@ PALM_DIMS = ("x", "y", "z", "roll", "pitch", "yaw")
 """The palm actions' first 6 dims (the commanded pose in its box); the synergies follow."""
 SETTLE_S = 1.0
 """The object's resting height is its lowest in the episode's first second (it is dropped onto the table)."""
+DEMO_STAGES = ("all", "descending", "closing", "closed", "lifted")
+"""--demo-stage: the recorded stages (benchmarks/record_demo_starts.py), or all of them."""
 MANUAL_NOISE = {"action_noise": 0.0, "noise_dims": "all", "noise_correlation": 0.0}
 """The manual noise flags (as argparse names them) and what each is when not given; `--sample` takes none."""
 
@@ -153,6 +164,26 @@ class PolicySampler:
             f"noise correlation {rho})")
 
 
+def demo_stage_file(path: Path, stage: str, folder: Path) -> Path:
+  """`path`'s start states of `stage` (all: the file itself) as a file in `folder`; a SystemExit naming
+  --demo-stage when the file holds none of it."""
+  from disagg.tasks.grasp.demo_starts import DemoStarts
+
+  try:
+    demos = DemoStarts.load(path, num_objects=10**6)  # the env checks the objects against its own set
+  except ValueError as err:
+    raise SystemExit(str(err).replace("--env.demo-starts", "--demo-starts")) from None
+  if stage == "all":
+    return path
+  rows = torch.tensor([s == stage for s in demos.stage])
+  if not bool(rows.any()):
+    raise SystemExit(f"--demo-stage {stage}: {path} holds none (it holds {', '.join(sorted(set(demos.stage)))})")
+  out = folder / f"{stage}.pt"
+  DemoStarts({k: v[rows] for k, v in demos.states.items()}, demos.object_index[rows],
+             [s for s in demos.stage if s == stage], demos.source).save(out)
+  return out
+
+
 def measure(args: argparse.Namespace) -> dict:
   from disagg.config import EvalCfg
   from disagg.envs import LocalEnvs
@@ -172,6 +203,10 @@ def measure(args: argparse.Namespace) -> dict:
     cfg.env.episode_length_s = args.episode_s
   cfg.env.rewards.hold_s = args.hold_s if args.hold_s is not None else (
     TRAIN_HOLD_S if args.critic is not None else EVAL_HOLD_S)  # the critic's episodes end as its run's did
+  if args.demo_starts is not None:  # every reset from the recorded states (the demo curriculum's share at 1)
+    folder = Path(tempfile.mkdtemp(prefix="grasp_stages_"))
+    cfg.env.demo_starts = str(demo_stage_file(args.demo_starts, args.demo_stage, folder))
+    cfg.env.demo_start_fraction = 1.0
   if cfg.checkpoint is not None:
     task = check_view_cfg(cfg, cfg.checkpoint, "grasp_stages")
   else:  # the critic's task, when it reads one
@@ -179,6 +214,8 @@ def measure(args: argparse.Namespace) -> dict:
   task.object_contact_sensor = True  # unobserved: the policy sees what it was trained on
   env, _ = build_view_env(cfg, task, play=False)
   env.set_adr_progress(adr_progress(args.adr, None))
+  if args.demo_starts is not None:
+    env.set_curriculum_level(0, 1)  # before the first reset: every episode starts from a recorded state
   envs = LocalEnvs(env)
   actor = Actor(cfg, envs, env, task, cfg.checkpoint)
   sampler = None
@@ -200,6 +237,7 @@ def measure(args: argparse.Namespace) -> dict:
   live = torch.ones(n, dtype=torch.bool, device=device)  # [N] still in its first episode
   reached = {s: torch.zeros(n, dtype=torch.bool, device=device) for s in STAGES}
   closest = torch.full((n,), float("inf"), device=device)  # [N] m
+  nearest_goal = torch.full((n,), float("inf"), device=device)  # [N] m, the object's closest to the goal
   rest = torch.full((n,), float("inf"), device=device)  # [N] resting height, m
   highest = torch.zeros(n, device=device)  # [N] highest lift above rest, m
   touching = torch.zeros(n, device=device)  # [N] steps with a fingertip pressing on the object
@@ -251,6 +289,7 @@ def measure(args: argparse.Namespace) -> dict:
       rest = torch.where(now, torch.minimum(rest, z), rest)
     lift = torch.where(torch.isfinite(rest), z - rest, torch.zeros_like(z))
     closest = torch.where(now, torch.minimum(closest, d_hand), closest)
+    nearest_goal = torch.where(now, torch.minimum(nearest_goal, d_goal), nearest_goal)
     highest = torch.where(now & (step >= settle_steps), torch.maximum(highest, lift), highest)
     reached["reach"] |= now & (d_hand <= args.reach_m)
     pressing = now & (force > args.contact_n)
@@ -297,6 +336,8 @@ def measure(args: argparse.Namespace) -> dict:
   source = f"policy {cfg.checkpoint}" if cfg.checkpoint else f"{cfg.actions} actions"
   if sampler is not None:
     source += sampler.describe()
+  if args.demo_starts is not None:
+    source += f", every episode from {args.demo_starts} ({args.demo_stage} states)"
   if args.action_noise > 0:
     source += f" + N(0, {args.action_noise}^2) noise on {args.noise_dims}"
     if rho > 0:
@@ -304,6 +345,7 @@ def measure(args: argparse.Namespace) -> dict:
   return {"source": source, "episodes": n,
           "adr": args.adr, **{s: float(reached[s].float().mean()) for s in STAGES},
           "closest_hand_m": float(closest.median()), "highest_lift_m": float(highest.median()),
+          "closest_goal_m": float(nearest_goal.median()),
           "contact_s": float(touching.median()) * env.step_dt,
           "phases": {p: {"share": float(phase_steps[k] / phase_steps.sum()),
                          **{t: float(phase_reward[k, i] / phase_steps[k]) if phase_steps[k] else None
@@ -344,6 +386,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   parser.add_argument("--hold-s", type=float, default=None,
                       help="seconds at the goal that end an episode as a success (default: eval's 2 s, or with "
                            "--critic training's 10 s)")
+  parser.add_argument("--demo-starts", type=Path, default=None,
+                      help="start every episode from this file's recorded states (benchmarks/record_demo_starts.py)")
+  parser.add_argument("--demo-stage", choices=DEMO_STAGES, default="all",
+                      help="with --demo-starts: only the states of this stage of the scripted grasp")
   parser.add_argument("--reach-m", type=float, default=0.1)
   parser.add_argument("--contact-n", type=float, default=1.0,
                       help="fingertip force on the object [N] that counts as contact")
@@ -362,6 +408,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   for name, default in MANUAL_NOISE.items():
     if getattr(args, name) is None:
       setattr(args, name, default)
+  if args.demo_stage != "all" and args.demo_starts is None:
+    parser.error(f"--demo-stage {args.demo_stage}: needs --demo-starts FILE")
   if args.num_envs < 1:
     parser.error(f"--num-envs {args.num_envs}: must be >= 1")
   if args.episode_s is not None and not args.episode_s > 0:
@@ -382,7 +430,8 @@ def main() -> None:
   print(f"\n{r['source']}, {r['episodes']} episodes at ADR {r['adr']}: "
         + ", ".join(f"{s} {r[s]:.2f}" for s in STAGES)
         + f"; median closest hand {r['closest_hand_m'] * 100:.1f} cm, median time in contact {r['contact_s']:.1f} s, "
-        f"median highest lift {r['highest_lift_m'] * 100:.1f} cm")
+        f"median highest lift {r['highest_lift_m'] * 100:.1f} cm, median closest object-to-goal "
+        f"{r['closest_goal_m'] * 100:.1f} cm")
   terms = [t for t in next(iter(r["phases"].values())) if t != "share"]
   print("\n| phase | share of steps | reward per step | " + " | ".join(terms) + " |\n" + "|---" * (len(terms) + 3) + "|")
   for name, row in r["phases"].items():

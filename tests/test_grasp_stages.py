@@ -32,11 +32,31 @@ def test_the_scripted_grasp_touches_before_it_lifts_and_lifts_before_it_succeeds
 
 
 @pytest.mark.parametrize("bad", [["--num-envs", "0"], ["--seconds", "0"], ["--action-noise", "-1"],
-                                 ["--noise-correlation", "1"]])
+                                 ["--noise-correlation", "1"], ["--demo-stage", "lifted"]])
 def test_bad_values_are_refused(stages, bad, capsys):
   with pytest.raises(SystemExit):
     stages.parse_args(bad)
   assert bad[0] in capsys.readouterr().err
+
+
+DEMOS = Path(__file__).parents[1] / "examples" / "demo_starts"
+
+
+def test_demo_starts_start_every_episode_from_the_chosen_stage(stages):
+  """From the recorded lifted states the object starts nearer the goal than from the closing ones (on the
+  table, 0.46 m below it); a stage the file lacks is refused by name."""
+  def nearest(stage: str) -> float:
+    args = stages.parse_args(["--task", "Disagg-Grasp-KukaAllegro-State", "--actions", "zero", "--objects", "1",
+                              "--num-envs", "2", "--seconds", "0.1", "--demo-starts",
+                              str(DEMOS / "cuboid_to_goal.pt"), "--demo-stage", stage])
+    r = stages.measure(args)
+    assert "(" + stage + " states)" in r["source"]
+    return r["closest_goal_m"]
+
+  on_table = nearest("closing")
+  assert on_table > 0.43 and nearest("lifted") < on_table - 0.02
+  with pytest.raises(SystemExit, match="--demo-stage closing: .*cuboid.pt holds none"):
+    stages.demo_stage_file(DEMOS / "cuboid.pt", "closing", Path("."))
 
 
 @pytest.fixture(scope="module")
