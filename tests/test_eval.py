@@ -29,25 +29,32 @@ def test_frames_png_keeps_the_last_grid_before_a_shown_world_resets_not_the_rese
   import torch
 
   from disagg.eval.play import Recorder
+  from disagg.tasks.grasp.cameras import VIEWER_CAMERA
 
+  rgb = torch.zeros((3, 60, 80, 3), dtype=torch.uint8)  # the viewer camera's buffer, rendered into in place
+  env = SimpleNamespace(step_dt=1 / 60, scene={VIEWER_CAMERA: SimpleNamespace(data=SimpleNamespace(rgb=rgb))})
   cfg = SimpleNamespace(video_fps=30, grid_worlds=2, num_envs=3)
-  task = SimpleNamespace(kind="depth", backend="warp", camera=SimpleNamespace(near=0.1, far=2.0, size=(80, 60)))
-  recorder = Recorder(cfg, SimpleNamespace(step_dt=1 / 60), task)  # a frame every 2 steps
+  task = SimpleNamespace(kind="state", backend="warp", camera=SimpleNamespace(near=0.1, far=2.0, size=(80, 60)))
+  recorder = Recorder(cfg, env, task)  # a frame every 2 steps
 
-  def obs(mm: int):
-    return {"depth": torch.full((3, 1, 60, 80), mm, dtype=torch.uint16)}
+  def render(value: int) -> None:
+    rgb.fill_(value)
 
-  shown = lambda: recorder.grid[0][0, 0].copy()
-  recorder.observe(0, obs(500))
-  first = shown()
-  recorder.observe(1, obs(900))  # between frames: nothing taken
-  recorder.observe(2, obs(1000), stale=torch.tensor([False, False, True]))  # world 2 is not in the grid
-  middle = shown()
-  assert not np.array_equal(first, middle)
-  recorder.observe(4, obs(300), stale=torch.tensor([False, True, False]))  # a shown world reset: grid kept
-  assert np.array_equal(shown(), middle) and len(recorder.video) == 3
-  recorder.write(tmp_path, obs(300))
-  assert (tmp_path / "frames.png").stat().st_size > 0
+  shown = lambda: int(recorder.grid[0][0, 0, 0])
+  render(10)
+  recorder.observe(0, None)
+  assert shown() == 10
+  render(20)
+  recorder.observe(1, None)  # between frames: nothing taken
+  render(30)
+  recorder.observe(2, None, stale=torch.tensor([False, False, True]))  # world 2 is not in the grid
+  assert shown() == 30
+  render(40)
+  recorder.observe(4, None, stale=torch.tensor([False, True, False]))  # a shown world reset: grid kept
+  assert shown() == 30 and len(recorder.video) == 3
+  render(50)  # the final reset's picture
+  recorder.write(tmp_path, None)
+  assert shown() == 30 and (tmp_path / "frames.png").stat().st_size > 0
 
 
 def test_eval_of_scripted_actions_succeeds_and_writes_results_frames_and_video(tmp_path, capsys):

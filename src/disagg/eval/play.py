@@ -117,7 +117,7 @@ class Recorder:
     pictures = _pictures(self.env, obs, self.kind, self.near, self.far, self.worlds)
     self.video.append(fr.upscale(pictures[0], self.scale))
     if stale is None or not bool(stale[: self.worlds].any()):
-      self.grid = pictures
+      self.grid = [p.copy() for p in pictures]  # the camera's buffer is rendered into in place: keep a copy
 
   def write(self, out: Path, obs) -> None:
     """frames.png (the grid worlds at the last frame `observe` kept, else as `obs` shows them) and video.mp4
