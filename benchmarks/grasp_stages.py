@@ -59,6 +59,7 @@ median closest object-to-goal distance says how near the goal a lifted object wa
 from __future__ import annotations
 
 import argparse
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -170,17 +171,17 @@ def demo_stage_file(path: Path, stage: str, folder: Path) -> Path:
   from disagg.tasks.grasp.demo_starts import DemoStarts
 
   try:
-    demos = DemoStarts.load(path, num_objects=10**6)  # the env checks the objects against its own set
+    demos = DemoStarts.load(path, num_objects=None)  # the env checks the objects against its own set
   except ValueError as err:
     raise SystemExit(str(err).replace("--env.demo-starts", "--demo-starts")) from None
   if stage == "all":
     return path
-  rows = torch.tensor([s == stage for s in demos.stage])
-  if not bool(rows.any()):
-    raise SystemExit(f"--demo-stage {stage}: {path} holds none (it holds {', '.join(sorted(set(demos.stage)))})")
+  try:
+    demos = demos.of_stage(stage)
+  except ValueError as err:
+    raise SystemExit(f"--demo-stage {stage}: {path} holds none ({str(err).split('(', 1)[1]}") from None
   out = folder / f"{stage}.pt"
-  DemoStarts({k: v[rows] for k, v in demos.states.items()}, demos.object_index[rows],
-             [s for s in demos.stage if s == stage], demos.source).save(out)
+  demos.save(out)
   return out
 
 
@@ -216,6 +217,7 @@ def measure(args: argparse.Namespace) -> dict:
   env.set_adr_progress(adr_progress(args.adr, None))
   if args.demo_starts is not None:
     env.set_curriculum_level(0, 1)  # before the first reset: every episode starts from a recorded state
+    shutil.rmtree(folder)  # the env has read the states
   envs = LocalEnvs(env)
   actor = Actor(cfg, envs, env, task, cfg.checkpoint)
   sampler = None

@@ -98,7 +98,6 @@ def record(args: argparse.Namespace):
   states = {k: torch.cat([taken[when][k][ids] for when, ids in rows]) for k in taken["closed"]}
   index = torch.cat([env.object_index.cpu()[ids] for _, ids in rows])
   stage = [when.split()[0] for when, ids in rows for _ in ids.tolist()]
-  ids = succeeded.nonzero().squeeze(-1)  # the grasps whose states are kept
   times = lambda ts: " ".join(map(str, ts))
   command = (f"python benchmarks/record_demo_starts.py --out {args.out} --objects {args.objects} --num-envs "
              f"{args.num_envs} --adr {args.adr} --descend-at {times(args.descend_at)} --closing-at "
@@ -110,7 +109,7 @@ def record(args: argparse.Namespace):
             "descending_s": [oracle_cfg.approach_s + t for t in args.descend_at],
             "closing_s": [opened_s + t for t in args.closing_at], "closed_s": closed_s,
             "lifted_s": [closed_s + t for t in args.lift_at],
-            "worlds": args.num_envs, "kept": len(ids), "seed": args.seed, "jacobian": args.jacobian}
+            "worlds": args.num_envs, "kept": int(succeeded.sum()), "seed": args.seed, "jacobian": args.jacobian}
   demos = DemoStarts(states, index, stage, source)
   demos.save(args.out)
   return demos, float(succeeded.float().mean())

@@ -52,8 +52,9 @@ class DemoStarts:
     os.replace(tmp, path)
 
   @classmethod
-  def load(cls, path: Path, num_objects: int) -> "DemoStarts":
-    """A file of start states for a task of `num_objects` objects; else a ValueError naming --env.demo-starts."""
+  def load(cls, path: Path, num_objects: int | None) -> "DemoStarts":
+    """A file of start states for a task of `num_objects` objects (None: any); else a ValueError naming
+    --env.demo-starts."""
     where = f"--env.demo-starts {path}"
     if not Path(path).is_file():
       raise ValueError(f"{where}: no such file (record one with benchmarks/record_demo_starts.py)")
@@ -71,10 +72,18 @@ class DemoStarts:
       if x is None or tuple(x.shape) != (len(index), size):
         raise ValueError(f"{where}: field {name} is {None if x is None else tuple(x.shape)}, expected "
                          f"({len(index)}, {size})")
-    if len(index) == 0 or int(index.max()) >= num_objects:
+    if len(index) == 0 or (num_objects is not None and int(index.max()) >= num_objects):
       raise ValueError(f"{where}: holds objects {sorted(set(index.tolist()))}; the task has {num_objects} "
                        f"(record with --objects {num_objects} or fewer)")
     return cls({k: v.float() for k, v in data["states"].items()}, index, list(data["stage"]), data["source"])
+
+  def of_stage(self, stage: str) -> "DemoStarts":
+    """The states taken at `stage` alone (same source); a ValueError naming the stages held when none is."""
+    rows = torch.tensor([s == stage for s in self.stage])
+    if not bool(rows.any()):
+      raise ValueError(f"stage {stage}: none held (the file holds {', '.join(sorted(set(self.stage)))})")
+    return DemoStarts({k: v[rows] for k, v in self.states.items()}, self.object_index[rows],
+                      [s for s in self.stage if s == stage], self.source)
 
   def rows_for(self, object_index: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """[n] one state row per world of `object_index` [n] (its own object's, drawn uniformly); a ValueError
