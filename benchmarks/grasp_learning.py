@@ -43,7 +43,7 @@ from pathlib import Path
 TASKS = {"state": "Disagg-Grasp-KukaAllegro-State", "depth": "Disagg-Grasp-KukaAllegro-Depth"}
 """--task -> the registered task: the State teacher, or the paper's depth teacher (its CNN, then the MLPs)."""
 COLUMNS = ("episode/return", "episode/length", "success/instant", "episode/success", "curriculum/gravity",
-           "curriculum/demo_fraction", "adr/level")
+           "curriculum/demo_fraction", "curriculum/goal_scale", "adr/level")
 """Scalars shown besides every `reward_terms/*`."""
 PALM_POSE_DIMS, SYNERGY_DIMS = 6, 5
 """The palm actions: the palm pose (xyz, rpy), then the finger synergies."""
@@ -123,7 +123,7 @@ def plot(scalars: dict[str, list[tuple[int, float]]], path: Path, curriculum: st
   axes[0].set_title("reward terms (mean per env-step)")
   for ax, tags, title in ((axes[1], ("episode/return",), "episode return"),
                           (axes[2], ("success/instant", "episode/success"), "success"),
-                          (axes[3], ("curriculum/gravity", "curriculum/demo_fraction", "adr/level"),
+                          (axes[3], ("curriculum/level", "curriculum/gravity", "curriculum/demo_fraction", "adr/level"),
                            f"task: curriculum {curriculum}")):
     for tag in tags:
       if tag in scalars:

@@ -117,13 +117,15 @@ def _object_z(env) -> torch.Tensor:
 
 
 def assert_same_physics_over_resets(plain, other, steps: int = 40) -> None:
-  """Step both envs with the same random actions over several resets (DR on): their physics stay bitwise equal."""
+  """Step both envs with the same random actions over several resets (DR on): their physics and rewards stay
+  bitwise equal."""
   generator = torch.Generator().manual_seed(1)
   shape = (plain.num_envs, plain.action_manager.total_action_dim)
   resets = 0
   for _ in range(steps):
     action = torch.rand(shape, generator=generator) * 2 - 1
     outs = [env.step(action) for env in (plain, other)]
+    assert torch.equal(outs[0][1], outs[1][1])  # and the same reward: the paper's terms, weights and kernels
     resets += int(outs[0][2].sum() + outs[0][3].sum())
   assert resets >= 4
   assert torch.equal(plain.sim.data.qpos, other.sim.data.qpos) and torch.equal(plain.sim.data.qvel, other.sim.data.qvel)

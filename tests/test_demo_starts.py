@@ -57,15 +57,54 @@ def test_the_recorder_keeps_closing_closed_and_lifted_states_of_successful_grasp
   assert demos.source["task"] == STATE and demos.source["objects"] == 1 and demos.source["date"]
 
 
-def _env(demo_file, fraction: float | None, seed: int = 0):
+def _env(demo_file, fraction: float | None, seed: int = 0, goal_scale_start: float | None = None,
+         gravity_start: float = 0.0):
   """A State env of 4 worlds, the cuboid, DR on, 0.5 s episodes (real resets within a test's steps)."""
   from disagg.tasks import make_env, task_cfg
 
   cfg = task_cfg(STATE)
   cfg.objects.num_objects, cfg.episode_length_s = 1, 0.5
+  cfg.rewards.goal_scale_start, cfg.gravity_start = goal_scale_start, gravity_start
   if fraction is not None:
     cfg.demo_starts, cfg.demo_start_fraction = str(demo_file), fraction
   return make_env(STATE, 4, cfg=cfg, seed=seed)
+
+
+def test_the_goal_kernel_sharpens_with_the_level_to_the_papers_and_adr_takes_it_on_from_there():
+  from disagg.tasks.grasp.env_cfg import RewardsCfg, curriculum_goal_scale
+
+  r = RewardsCfg(goal_scale_start=5.0)  # the paper's: 15 at ADR 0, 20 at full ADR
+  assert [curriculum_goal_scale(r, k, 4, 0.0) for k in range(5)] == [5.0, 7.5, 10.0, 12.5, 15.0]
+  assert curriculum_goal_scale(r, 4, 4, 0.5) == 17.5  # the last level: ADR's own kernel, wherever ADR stands
+  assert curriculum_goal_scale(RewardsCfg(), 0, 4, 0.0) == 15.0  # none set: the paper's at every level
+  c = Curriculum(CurriculumCfg(kind="demo", increments=2, threshold=0.3, min_resets=0))
+  assert c.stats(None, 0.5, (5.0, 15.0))["curriculum/goal_scale"] == 5.0
+  c.update(0.5, 1)
+  assert c.stats(None, 0.5, (5.0, 15.0))["curriculum/goal_scale"] == 10.0
+  c.update(0.5, 1)
+  assert c.stats(None, 0.5, (5.0, 15.0))["curriculum/goal_scale"] == 15.0 and "curriculum/goal_scale" not in c.stats(None, 0.5)
+
+
+def test_a_wider_goal_kernel_pays_more_away_from_the_goal_on_the_same_physics_until_its_last_level():
+  """All of g from the first level (gravity_start 1), so only the reward's kernel differs from the paper's."""
+  plain, wide = _env(None, None), _env(None, None, goal_scale_start=5.0, gravity_start=1.0)
+  wide.set_curriculum_level(0, 4)
+  wide.set_adr_level(0, 10)  # ADR rewrites the reward terms: the curriculum's kernel stands
+  assert wide.goal_scale == 5.0 and wide.reward_manager.get_term_cfg("object_to_goal").params["scale"] == 5.0
+  for env in (plain, wide):
+    env.reset()
+  zero = torch.zeros(4, plain.action_manager.total_action_dim)
+  weight = plain.reward_manager.get_term_cfg("object_to_goal").weight * plain.step_dt_scale
+  for _ in range(3):
+    terms = [env.step(zero)[4]["reward_terms"]["object_to_goal"] / weight for env in (plain, wide)]
+    # exp(-5 d) = exp(-15 d) ** (1 / 3) on the same object: more, everywhere off the goal
+    torch.testing.assert_close(terms[1], terms[0] ** (1 / 3), rtol=1e-4, atol=0)
+    assert (terms[1] > 2 * terms[0]).all()
+  wide.set_curriculum_level(4, 4)
+  assert wide.goal_scale == 15.0
+  for env in (plain, wide):
+    env.reset()
+  assert_same_physics_over_resets(plain, wide)  # and the same rewards, bitwise
 
 
 def test_a_demo_start_puts_joints_object_and_grip_where_they_were_recorded(demo_file):

@@ -280,3 +280,5 @@ def test_bad_success_settings_are_refused():
     RewardsCfg(hold_s=0.0)
   with pytest.raises(ValueError, match="--env.rewards.success-threshold -0.1: must be > 0"):
     RewardsCfg(success_threshold=-0.1)
+  with pytest.raises(ValueError, match="--env.rewards.goal-scale-start 0.0: must be > 0"):
+    RewardsCfg(goal_scale_start=0.0)

@@ -19,9 +19,10 @@ from disagg.config import PlotCfg
 from disagg.eval.logs import read_scalars
 
 ENV_STEPS = "perf/env_steps"
-DEFAULT_TAGS = ("success/instant", "episode/return", "adr/level", "curriculum/gravity", "curriculum/demo_fraction")
+DEFAULT_TAGS = ("success/instant", "episode/return", "adr/level", "curriculum/gravity", "curriculum/demo_fraction",
+                "curriculum/goal_scale")
 """The panels `disagg plot` draws when --tags is not given (those no run logged are left out)."""
-QUIET_TAGS = ("curriculum/gravity", "curriculum/demo_fraction")
+QUIET_TAGS = ("curriculum/gravity", "curriculum/demo_fraction", "curriculum/goal_scale")
 """Default panels only some runs log (a task curriculum's): left out without a note."""
 GRID_POINTS = 200
 """Points of the common env-step grid a group's runs are interpolated onto."""

@@ -11,6 +11,10 @@ paper's task. `none` (the default) is DEXTRAH's training: no level is ever sent.
 The level travels to every sim in the action message's header beside the ADR level, is checkpointed, and
 is logged as `curriculum/level` (k / K) and `curriculum/gravity` (the fraction of g on the object) or
 `curriculum/demo_fraction` (the share of resets from recorded states).
+
+Either kind may also widen the reward's object-to-goal kernel (`--env.rewards.goal-scale-start`): its
+sharpness rises from that value to the paper's (15 /m at ADR level 0) at the last level, logged as
+`curriculum/goal_scale`.
 """
 
 from __future__ import annotations
@@ -81,12 +85,17 @@ class Curriculum:
     """Count `resets` and raise the level if the rule says so; returns whether it rose."""
     return self.controller.update(success_rate, resets)
 
-  def stats(self, gravity_start: float | None, demo_start_fraction: float | None = None) -> dict[str, float]:
+  def stats(self, gravity_start: float | None, demo_start_fraction: float | None = None,
+            goal_scale: tuple[float, float] | None = None) -> dict[str, float]:
     """The logged scalars: the level as k / K and, with the task's start value known, the fraction of g
-    (`gravity`) or the share of resets from recorded states (`demo`)."""
+    (`gravity`) or the share of resets from recorded states (`demo`); with `goal_scale` (the kernel's
+    sharpness at the first level, the paper's at ADR level 0), the sharpness now."""
     if not self.active:
       return {}
     out = {"curriculum/level": self.controller.progress}
+    if goal_scale is not None:
+      start, paper = goal_scale
+      out["curriculum/goal_scale"] = paper if self.finished else start + (paper - start) * self.controller.progress
     if self.cfg.kind == "gravity" and gravity_start is not None:
       out["curriculum/gravity"] = (1.0 if self.finished
                                    else gravity_start + (1.0 - gravity_start) * self.controller.progress)

@@ -368,7 +368,10 @@ class Learner:
       if curriculum.update(success, resets):
         self.envs.set_curriculum_level(curriculum.level, curriculum.increments)
       task = self.task_cfg or {}
-      out |= curriculum.stats(task.get("gravity_start"), task.get("demo_start_fraction"))
+      rewards = task.get("rewards") or {}
+      goal_scale = ((rewards["goal_scale_start"], rewards["goal_scale"])
+                    if rewards.get("goal_scale_start") is not None else None)
+      out |= curriculum.stats(task.get("gravity_start"), task.get("demo_start_fraction"), goal_scale)
       if not was_finished:
         return out | self._adr_stats()
     if self.cfg.adr.enabled and self.adr.update(success, resets):

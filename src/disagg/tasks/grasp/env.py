@@ -20,7 +20,7 @@ from mjlab.envs import ManagerBasedRlEnv
 
 from disagg.tasks.grasp import mdp
 from disagg.tasks.grasp.demo_starts import DemoStarts, write_state
-from disagg.tasks.grasp.env_cfg import SUCCESS_TERM, GraspTaskCfg, apply_adr
+from disagg.tasks.grasp.env_cfg import SUCCESS_TERM, GraspTaskCfg, RewardsCfg, apply_adr, curriculum_goal_scale
 from disagg.tasks.grasp.sim_settings import enable_cpu_graph
 
 NO_SUCCESS = -1.0
@@ -31,14 +31,15 @@ class GraspEnv(ManagerBasedRlEnv):
   def __init__(self, cfg, device: str, goal: tuple[float, float, float], success_threshold: float,
                num_objects: int, env_offset: int = 0, task: GraspTaskCfg | None = None, cpu_graph: bool = True,
                gravity_start: float = 0.0, demo_starts: str | None = None, demo_start_fraction: float = 0.5,
-               **kwargs) -> None:
+               rewards: RewardsCfg | None = None, **kwargs) -> None:
     """`task`: the config the env was built from, when its randomization may be widened by ADR (None:
     built without randomization, e.g. for play; `set_adr_level` then changes nothing). `cpu_graph`: on CPU,
     replay the physics and rendering as captured Warp graphs (`sim_settings.enable_cpu_graph`).
     `gravity_start`: the fraction of g on the object at gravity-curriculum level 0 (`set_curriculum_level`).
     `demo_starts`: a file of recorded start states; with one, `set_curriculum_level` is the demo-start
     curriculum's (`demo_start_fraction` of the resets start from it at level 0, none at the last level) and
-    the gravity curriculum's is not."""
+    the gravity curriculum's is not. `rewards`: the reward config the env was built with, whose
+    `goal_scale_start` (if set) the curriculum's level sharpens to the paper's object-to-goal kernel."""
     self._goal = goal
     self._task = task
     self.env_offset = env_offset
@@ -52,6 +53,10 @@ class GraspEnv(ManagerBasedRlEnv):
     self.demo_fraction = 0.0
     """The share of resets that start from a recorded state now (0: the paper's task)."""
     self._demo_rng = torch.Generator().manual_seed((cfg.seed or 0) + env_offset)  # only drawn while > 0
+    self._rewards = rewards
+    self._curriculum_level: tuple[int, int] | None = None  # (level, increments) set last
+    self.goal_scale: float | None = None
+    """The object-to-goal sharpness a task curriculum set last (None: never set; the built one, the paper's)."""
     self._success_threshold = success_threshold
     self.num_objects = num_objects
     super().__init__(cfg=cfg, device=device, **kwargs)
@@ -82,6 +87,8 @@ class GraspEnv(ManagerBasedRlEnv):
       return
     apply_adr(self, self._task, alpha)
     changed, self.adr_progress = alpha != self.adr_progress, alpha
+    if self._curriculum_level is not None:  # ADR rewrote the kernel: the curriculum's stands until its end
+      self._set_goal_scale(*self._curriculum_level)
     if changed:
       print(f"[disagg] envs {self.env_offset}..{self.env_offset + self.num_envs - 1}: ADR {alpha:.3f}, "
             f"{self.live_ranges()}", file=sys.stderr, flush=True)
@@ -90,10 +97,13 @@ class GraspEnv(ManagerBasedRlEnv):
     """The task curriculum at level `level` of `increments`. Gravity: the object feels gravity_start + (1 -
     gravity_start) level / increments of g from the next step (all of it at the last level). Demo starts
     (an env built with `demo_starts`): demo_start_fraction (1 - level / increments) of the resets from then
-    on start from a recorded state (none at the last level)."""
+    on start from a recorded state (none at the last level). Either kind, with the rewards'
+    `goal_scale_start`: the object-to-goal kernel's sharpness rises from it to the paper's at the last level."""
     if increments < 1 or not 0 <= level <= increments:
       raise ValueError(f"curriculum level {level} of {increments} increments: must satisfy 0 <= level <= "
                        f"increments, increments >= 1")
+    self._curriculum_level = (level, increments)
+    self._set_goal_scale(level, increments)
     if self._demo_path is not None:
       self._set_demo_level(level, increments)
       return
@@ -105,6 +115,18 @@ class GraspEnv(ManagerBasedRlEnv):
     if changed:
       print(f"[disagg] envs {self.env_offset}..{self.env_offset + self.num_envs - 1}: curriculum level {level}/"
             f"{increments}, gravity on the object {gravity:.3f} g", file=sys.stderr, flush=True)
+
+  def _set_goal_scale(self, level: int, increments: int) -> None:
+    """The object-to-goal sharpness at this level (`env_cfg.curriculum_goal_scale`); only with a
+    `goal_scale_start`, so that without one the term stays ADR's alone."""
+    if self._rewards is None or self._rewards.goal_scale_start is None:
+      return
+    scale = curriculum_goal_scale(self._rewards, level, increments, self.adr_progress)
+    changed, self.goal_scale = scale != self.goal_scale, scale
+    self.reward_manager.get_term_cfg("object_to_goal").params["scale"] = scale
+    if changed:
+      print(f"[disagg] envs {self.env_offset}..{self.env_offset + self.num_envs - 1}: curriculum level {level}/"
+            f"{increments}, object-to-goal sharpness {scale:.2f} /m", file=sys.stderr, flush=True)
 
   def _set_demo_level(self, level: int, increments: int) -> None:
     if self._demo is None:

@@ -95,6 +95,10 @@ class RewardsCfg:
   """lift_weight at full ADR progress: ADR anneals it linearly (DextrAH: 5 -> 0)."""
   goal_scale_terminal: float = 20.0
   """goal_scale at full ADR progress: ADR sharpens the object-to-goal term linearly (DextrAH: 15 -> 20)."""
+  goal_scale_start: float | None = None
+  """goal_scale at a task curriculum's first level (--learner.curriculum.kind gravity or demo), sharpened
+  linearly to goal_scale, the paper's, at its last: a wider object-to-goal kernel that pays for carrying a
+  lifted object toward the goal from further away; None: goal_scale throughout."""
   finger_curl_weight: float = -0.01
   """Weight of the squared finger deviation from `curl_pose` at ADR level 0 (DextrAH: -0.01)."""
   finger_curl_weight_terminal: float = -0.01
@@ -115,6 +119,9 @@ class RewardsCfg:
   def __post_init__(self) -> None:
     if self.success_threshold <= 0:
       raise ValueError(f"--env.rewards.success-threshold {self.success_threshold}: must be > 0")
+    if self.goal_scale_start is not None and self.goal_scale_start <= 0:
+      raise ValueError(f"--env.rewards.goal-scale-start {self.goal_scale_start}: must be > 0 (or None: no "
+                       "curriculum of the object-to-goal sharpness)")
     if self.hold_s is not None and self.hold_s <= 0:
       raise ValueError(f"--env.rewards.hold-s {self.hold_s}: must be > 0")
     if len(self.curl_pose) != 16:
@@ -314,6 +321,16 @@ def _annealed(r: RewardsCfg, alpha: float) -> tuple[float, float, float]:
   return (r.lift_weight + alpha * (r.lift_weight_terminal - r.lift_weight),
           r.goal_scale + alpha * (r.goal_scale_terminal - r.goal_scale),
           r.finger_curl_weight + alpha * (r.finger_curl_weight_terminal - r.finger_curl_weight))
+
+
+def curriculum_goal_scale(r: RewardsCfg, level: int, increments: int, adr_progress: float) -> float:
+  """The object-to-goal sharpness at task-curriculum level `level` of `increments`: `goal_scale_start` at
+  level 0 rising linearly to the paper's at the last level, where it is exactly ADR's own at `adr_progress`
+  (without a `goal_scale_start`, ADR's own at every level)."""
+  paper = _annealed(r, adr_progress)[1]
+  if r.goal_scale_start is None or level == increments:
+    return paper
+  return r.goal_scale_start + (paper - r.goal_scale_start) * level / increments
 
 
 def _rewards(task: GraspTaskCfg) -> dict[str, RewardTermCfg]:
