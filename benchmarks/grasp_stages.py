@@ -47,6 +47,14 @@ object:
 
   python benchmarks/grasp_stages.py --actions oracle --critic out/grasp_learning/run/last.pt --num-envs 16
 
+`--carry-assist` (palm actions) adds to a world's palm x and y actions, once its object is --carry-after-m
+above rest, a shift that integrates the object's horizontal offset from the goal (--carry-gain per second, in
+the palm box's action units, clipped to the box; the height stays the policy's): the policy's own grasp,
+fingers and lift with its palm walked over the goal, which says whether the grasp it learned would hold the
+object on the way, i.e. whether only the palm's horizontal command stands between its lift and a success:
+
+  python benchmarks/grasp_stages.py --checkpoint examples/policies/grasp_state_cpu.pt --num-envs 16 --carry-assist
+
 `--demo-starts FILE` starts every episode from the file's recorded states (benchmarks/record_demo_starts.py;
 `--demo-stage` picks one stage of them: descending, closing, closed or lifted) instead of the task's reset,
 as the demo-start curriculum does: how far a policy gets from each step of the scripted grasp. The summary's
@@ -165,6 +173,39 @@ class PolicySampler:
             f"noise correlation {rho})")
 
 
+class CarryAssist:
+  """`--carry-assist`: once a world's object is lifted, a shift is added to its palm's x and y actions that
+  integrates the object's horizontal offset from the goal (d shift / dt = gain (goal - object) / the palm box's
+  half-extent, in action units), clipped to the box; the height stays the policy's. The policy's own grasp and
+  fingers, its palm walked over the goal: a probe of whether that grasp holds the object on the way (the
+  carry the policy has not learned)."""
+
+  def __init__(self, n: int, pos_lo, pos_hi, gain: float, device) -> None:
+    self.half = (torch.tensor(pos_hi, device=device) - torch.tensor(pos_lo, device=device)) / 2  # [3] m per unit
+    self.gain = gain
+    self.offset = torch.zeros(n, 3, device=device)  # [N, 3] action units (z stays 0)
+    self.engaged = torch.zeros(n, dtype=torch.bool, device=device)  # [N]
+
+  def engage(self, worlds: torch.Tensor) -> None:
+    """Worlds `worlds` [N] bool start carrying (from the next `advance`)."""
+    self.engaged |= worlds
+
+  def __call__(self, action: torch.Tensor) -> torch.Tensor:
+    """The action [N, A] with its palm's x and y (dims 0, 1) shifted by the engaged worlds' offsets."""
+    out = action.clone()
+    out[:, :3] = (action[:, :3].clamp(-1.0, 1.0) + self.offset).clamp(-1.0, 1.0)
+    return out
+
+  def advance(self, dt: float, to_goal: torch.Tensor, done: torch.Tensor) -> None:
+    """One step of `dt` s with the objects `to_goal` [N, 3] (goal - object, m) from the goal; worlds whose
+    episode ended (`done` [N]) let go."""
+    step = self.gain * dt * to_goal / self.half
+    step[:, 2] = 0.0  # the lift is the policy's
+    self.offset = torch.where((self.engaged & ~done).unsqueeze(1), (self.offset + step).clamp(-2.0, 2.0),
+                              torch.zeros_like(self.offset))
+    self.engaged &= ~done
+
+
 def demo_stage_file(path: Path, stage: str, folder: Path) -> Path:
   """`path`'s start states of `stage` (all: the file itself) as a file in `folder`; a SystemExit naming
   --demo-stage when the file holds none of it."""
@@ -256,6 +297,11 @@ def measure(args: argparse.Namespace) -> dict:
   noise_mask[NOISE_DIMS[args.noise_dims]] = 1.0
   rho = args.noise_correlation
   drawn = None  # [N, A] this episode's noise so far (one episode per world: it never restarts)
+  assist = None
+  if args.carry_assist:
+    if dims != palm_dims:
+      raise SystemExit(f"--carry-assist: needs the palm actions ({palm_dims} dims), not {dims}")
+    assist = CarryAssist(n, action_term.cfg.palm.pos_lo, action_term.cfg.palm.pos_hi, args.carry_gain, device)
   obs = envs.reset()
   steps = envs.spec.episode_length if args.seconds is None else min(envs.spec.episode_length,
                                                                      round(args.seconds / env.step_dt))
@@ -272,6 +318,8 @@ def measure(args: argparse.Namespace) -> dict:
       fresh = torch.randn(action.shape, generator=noise, device=action.device)
       drawn = fresh if drawn is None else correlated_noise(drawn, fresh, rho)  # as the learner's
       action = action + args.action_noise * noise_mask * drawn
+    if assist is not None:
+      action = assist(action)
     batch = envs.step(action)
     actor.observe(batch)
     obs = batch.obs
@@ -298,6 +346,9 @@ def measure(args: argparse.Namespace) -> dict:
     reached["contact"] |= pressing
     touching += pressing.float()
     reached["lift"] |= now & (step >= settle_steps) & (lift >= args.lift_m)
+    if assist is not None:
+      assist.advance(env.step_dt, mdp.goal_pos(env, goal) - mdp.object_pos(env), batch.done)
+      assist.engage(now & (step >= settle_steps) & (lift >= args.carry_after_m))
     reached["carry"] |= now & (d_goal <= args.carry_m)
     reached["success"] |= live & batch.success  # the step's own flag, before any reset
     phase = torch.where(d_goal <= args.carry_m, 3, torch.where((step >= settle_steps) & (lift >= args.lift_m), 2,
@@ -340,6 +391,9 @@ def measure(args: argparse.Namespace) -> dict:
     source += sampler.describe()
   if args.demo_starts is not None:
     source += f", every episode from {args.demo_starts} ({args.demo_stage} states)"
+  if assist is not None:
+    source += (f", palm carried toward the goal once the object is {args.carry_after_m} m up "
+               f"(--carry-assist, gain {args.carry_gain} /s)")
   if args.action_noise > 0:
     source += f" + N(0, {args.action_noise}^2) noise on {args.noise_dims}"
     if rho > 0:
@@ -392,6 +446,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                       help="start every episode from this file's recorded states (benchmarks/record_demo_starts.py)")
   parser.add_argument("--demo-stage", choices=DEMO_STAGES, default="all",
                       help="with --demo-starts: only the states of this stage of the scripted grasp")
+  parser.add_argument("--carry-assist", action="store_true",
+                      help="palm actions: once a world's object is --carry-after-m up, add to its palm's x and y "
+                           "actions a shift integrating the object's horizontal offset from the goal (the policy's "
+                           "own grasp and lift, its palm walked over the goal: does that grasp hold on the way?)")
+  parser.add_argument("--carry-after-m", type=float, default=0.15,
+                      help="with --carry-assist: the lift above rest [m] at which the carry starts")
+  parser.add_argument("--carry-gain", type=float, default=2.0,
+                      help="with --carry-assist: how fast the palm's shift integrates the object's offset from the "
+                           "goal [1/s]")
   parser.add_argument("--reach-m", type=float, default=0.1)
   parser.add_argument("--contact-n", type=float, default=1.0,
                       help="fingertip force on the object [N] that counts as contact")
@@ -414,6 +477,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.error(f"--demo-stage {args.demo_stage}: needs --demo-starts FILE")
   if args.num_envs < 1:
     parser.error(f"--num-envs {args.num_envs}: must be >= 1")
+  if not args.carry_after_m > 0:
+    parser.error(f"--carry-after-m {args.carry_after_m}: must be > 0 (a lift above rest, m)")
+  if not args.carry_gain > 0:
+    parser.error(f"--carry-gain {args.carry_gain}: must be > 0 (1/s)")
   if args.episode_s is not None and not args.episode_s > 0:
     parser.error(f"--episode-s {args.episode_s}: must be > 0 (or left out: the task's 10 s)")
   if args.hold_s is not None and not args.hold_s > 0:

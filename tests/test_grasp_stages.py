@@ -32,7 +32,8 @@ def test_the_scripted_grasp_touches_before_it_lifts_and_lifts_before_it_succeeds
 
 
 @pytest.mark.parametrize("bad", [["--num-envs", "0"], ["--seconds", "0"], ["--action-noise", "-1"],
-                                 ["--noise-correlation", "1"], ["--demo-stage", "lifted"]])
+                                 ["--noise-correlation", "1"], ["--demo-stage", "lifted"], ["--carry-after-m", "0"],
+                                 ["--carry-gain", "-1"]])
 def test_bad_values_are_refused(stages, bad, capsys):
   with pytest.raises(SystemExit):
     stages.parse_args(bad)
@@ -196,3 +197,34 @@ def test_critic_is_refused_when_it_is_not_a_training_checkpoint(stages, tmp_path
   bad.write_text("not a checkpoint")
   with pytest.raises(ValueError, match="--critic"):
     stages.measure(stages.parse_args(["--actions", "oracle", "--critic", str(bad), "--num-envs", "1"]))
+
+
+def test_the_carry_assist_walks_only_lifted_worlds_palms_toward_the_goal_clipped_and_lets_go(stages):
+  from disagg.tasks.grasp.actions import PalmActionCfg
+
+  palm = PalmActionCfg()  # x box 0.25..0.75: 0.25 m per action unit
+  assist = stages.CarryAssist(3, palm.pos_lo, palm.pos_hi, gain=2.0, device="cpu")
+  action = torch.zeros(3, 11)
+  action[:, 0] = 0.9
+  to_goal = torch.tensor([[-0.2, 0.0, 0.3]] * 3)  # 0.2 m short of the goal in x; z: the policy's to lift
+  none = torch.zeros(3, dtype=torch.bool)
+  assist.advance(0.25, to_goal, none)
+  torch.testing.assert_close(assist(action), action)  # nothing lifted: the policy's own actions
+  assist.engage(torch.tensor([True, False, True]))
+  assist.advance(0.25, to_goal, none)
+  out = assist(action)
+  # 2 /s x 0.25 s x (-0.2 m / 0.25 m) = -0.4 units
+  torch.testing.assert_close(out[:, 0], torch.tensor([0.9 - 0.4, 0.9, 0.9 - 0.4]))
+  assert torch.equal(out[:, 1:], action[:, 1:])  # y (none to go), the height, orientation and fingers untouched
+  assist.advance(0.25, to_goal / 2, torch.tensor([False, False, True]))  # nearer; world 2's episode ended: it lets go
+  torch.testing.assert_close(assist(action)[:, 0], torch.tensor([0.9 - 0.6, 0.9, 0.9]))
+  big = action.clone()
+  big[:, 0] = -0.8
+  assert (assist(big)[:, 0] >= -1.0).all()  # clipped to the box
+
+
+def test_the_carry_assist_runs_on_the_palm_actions_and_says_so(stages):
+  args = stages.parse_args(["--task", "Disagg-Grasp-KukaAllegro-State", "--actions", "zero", "--objects", "1",
+                            "--num-envs", "1", "--seconds", "0.1", "--carry-assist"])
+  r = stages.measure(args)  # the task's default palm actions: it runs, and says what it did
+  assert "--carry-assist" in r["source"]
