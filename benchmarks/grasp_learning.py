@@ -43,7 +43,7 @@ from pathlib import Path
 TASKS = {"state": "Disagg-Grasp-KukaAllegro-State", "depth": "Disagg-Grasp-KukaAllegro-Depth"}
 """--task -> the registered task: the State teacher, or the paper's depth teacher (its CNN, then the MLPs)."""
 COLUMNS = ("episode/return", "episode/length", "success/instant", "episode/success", "curriculum/gravity",
-           "curriculum/demo_fraction", "curriculum/goal_scale", "adr/level")
+           "curriculum/demo_fraction", "curriculum/goal_scale", "curriculum/carry_assist", "adr/level")
 """Scalars shown besides every `reward_terms/*`."""
 PALM_POSE_DIMS, SYNERGY_DIMS = 6, 5
 """The palm actions: the palm pose (xyz, rpy), then the finger synergies."""

@@ -173,39 +173,6 @@ class PolicySampler:
             f"noise correlation {rho})")
 
 
-class CarryAssist:
-  """`--carry-assist`: once a world's object is lifted, a shift is added to its palm's x and y actions that
-  integrates the object's horizontal offset from the goal (d shift / dt = gain (goal - object) / the palm box's
-  half-extent, in action units), clipped to the box; the height stays the policy's. The policy's own grasp and
-  fingers, its palm walked over the goal: a probe of whether that grasp holds the object on the way (the
-  carry the policy has not learned)."""
-
-  def __init__(self, n: int, pos_lo, pos_hi, gain: float, device) -> None:
-    self.half = (torch.tensor(pos_hi, device=device) - torch.tensor(pos_lo, device=device)) / 2  # [3] m per unit
-    self.gain = gain
-    self.offset = torch.zeros(n, 3, device=device)  # [N, 3] action units (z stays 0)
-    self.engaged = torch.zeros(n, dtype=torch.bool, device=device)  # [N]
-
-  def engage(self, worlds: torch.Tensor) -> None:
-    """Worlds `worlds` [N] bool start carrying (from the next `advance`)."""
-    self.engaged |= worlds
-
-  def __call__(self, action: torch.Tensor) -> torch.Tensor:
-    """The action [N, A] with its palm's x and y (dims 0, 1) shifted by the engaged worlds' offsets."""
-    out = action.clone()
-    out[:, :3] = (action[:, :3].clamp(-1.0, 1.0) + self.offset).clamp(-1.0, 1.0)
-    return out
-
-  def advance(self, dt: float, to_goal: torch.Tensor, done: torch.Tensor) -> None:
-    """One step of `dt` s with the objects `to_goal` [N, 3] (goal - object, m) from the goal; worlds whose
-    episode ended (`done` [N]) let go."""
-    step = self.gain * dt * to_goal / self.half
-    step[:, 2] = 0.0  # the lift is the policy's
-    self.offset = torch.where((self.engaged & ~done).unsqueeze(1), (self.offset + step).clamp(-2.0, 2.0),
-                              torch.zeros_like(self.offset))
-    self.engaged &= ~done
-
-
 def demo_stage_file(path: Path, stage: str, folder: Path) -> Path:
   """`path`'s start states of `stage` (all: the file itself) as a file in `folder`; a SystemExit naming
   --demo-stage when the file holds none of it."""
@@ -228,6 +195,7 @@ def demo_stage_file(path: Path, stage: str, folder: Path) -> Path:
 
 def measure(args: argparse.Namespace) -> dict:
   from disagg.config import EvalCfg
+  from disagg.tasks.grasp.carry_assist import CarryAssist
   from disagg.envs import LocalEnvs
   from disagg.eval.evaluate import adr_progress
   from disagg.eval.play import Actor, build_view_env, check_view_cfg

@@ -58,13 +58,14 @@ def test_the_recorder_keeps_closing_closed_and_lifted_states_of_successful_grasp
 
 
 def _env(demo_file, fraction: float | None, seed: int = 0, goal_scale_start: float | None = None,
-         gravity_start: float = 0.0):
+         gravity_start: float = 0.0, carry_assist: tuple[float, float] = (0.0, 0.15)):
   """A State env of 4 worlds, the cuboid, DR on, 0.5 s episodes (real resets within a test's steps)."""
   from disagg.tasks import make_env, task_cfg
 
   cfg = task_cfg(STATE)
   cfg.objects.num_objects, cfg.episode_length_s = 1, 0.5
   cfg.rewards.goal_scale_start, cfg.gravity_start = goal_scale_start, gravity_start
+  cfg.carry_assist_gain, cfg.carry_assist_height = carry_assist
   if fraction is not None:
     cfg.demo_starts, cfg.demo_start_fraction = str(demo_file), fraction
   return make_env(STATE, 4, cfg=cfg, seed=seed)
@@ -164,3 +165,35 @@ def test_a_bad_file_or_a_curriculum_without_one_is_refused_by_name(demo_file, tm
   ok = TrainCfg(task=STATE, learner=demo)
   ok.env.demo_starts, ok.env.objects.num_objects = str(demo_file), 1
   check_train_cfg(ok)
+
+
+def test_the_carry_assist_walks_lifted_palms_toward_the_goal_weakens_with_the_level_and_is_gone_at_the_last():
+  """Engaged from 1 mm above the table (so every resting object counts as lifted), all of g from the start."""
+  from disagg.tasks.grasp import mdp
+  from disagg.tasks.grasp.actions import PalmActionCfg
+
+  plain, assisted = _env(None, None), _env(None, None, gravity_start=1.0, carry_assist=(4.0, 0.001))
+  assisted.set_curriculum_level(2, 4)
+  assert assisted._assist.gain == 2.0  # 4 /s x (1 - 2/4)
+  for env in (plain, assisted):
+    env.reset()
+  zero = torch.zeros(4, plain.action_manager.total_action_dim)
+  assisted.step(zero)  # the resting objects engage it after this step
+  assert assisted._assist.engaged.all() and torch.equal(assisted._assist.offset, torch.zeros(4, 3))
+  before = mdp.goal_pos(assisted, assisted._goal) - mdp.object_pos(assisted)
+  _, _, terminated, truncated, _ = assisted.step(zero)
+  assert not (terminated | truncated).any()
+  half = (torch.tensor(PalmActionCfg().pos_hi) - torch.tensor(PalmActionCfg().pos_lo)) / 2
+  expected = 2.0 * assisted.step_dt * (mdp.goal_pos(assisted, assisted._goal) - mdp.object_pos(assisted)) / half
+  expected[:, 2] = 0.0  # the height stays the policy's
+  torch.testing.assert_close(assisted._assist.offset, expected)
+  assert (before[:, 2] > 0.3).all()  # the goal is above: the assist does not lift
+  assisted.step(zero)
+  sent = assisted.action_manager.action  # what the action term got: the zero action, its palm x, y shifted
+  torch.testing.assert_close(sent[:, :2], expected[:, :2], atol=1e-3, rtol=0.05)
+  assert torch.equal(sent[:, 2:], zero[:, 2:])
+  assisted.set_curriculum_level(4, 4)
+  assert assisted._assist is None
+  for env in (plain, assisted):
+    env.reset()
+  assert_same_physics_over_resets(plain, assisted)

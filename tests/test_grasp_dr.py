@@ -282,3 +282,10 @@ def test_bad_success_settings_are_refused():
     RewardsCfg(success_threshold=-0.1)
   with pytest.raises(ValueError, match="--env.rewards.goal-scale-start 0.0: must be > 0"):
     RewardsCfg(goal_scale_start=0.0)
+  from disagg.tasks import task_cfg
+
+  for flag, value in (("carry_assist_gain", -1.0), ("carry_assist_height", 0.0)):
+    cfg = task_cfg("Disagg-Grasp-KukaAllegro-State")
+    setattr(cfg, flag, value)
+    with pytest.raises(ValueError, match=f"--env.{flag.replace('_', '-')} {value}: must be"):
+      cfg.__post_init__()

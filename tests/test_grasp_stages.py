@@ -203,7 +203,9 @@ def test_the_carry_assist_walks_only_lifted_worlds_palms_toward_the_goal_clipped
   from disagg.tasks.grasp.actions import PalmActionCfg
 
   palm = PalmActionCfg()  # x box 0.25..0.75: 0.25 m per action unit
-  assist = stages.CarryAssist(3, palm.pos_lo, palm.pos_hi, gain=2.0, device="cpu")
+  from disagg.tasks.grasp.carry_assist import CarryAssist
+
+  assist = CarryAssist(3, palm.pos_lo, palm.pos_hi, gain=2.0, device="cpu")
   action = torch.zeros(3, 11)
   action[:, 0] = 0.9
   to_goal = torch.tensor([[-0.2, 0.0, 0.3]] * 3)  # 0.2 m short of the goal in x; z: the policy's to lift

@@ -20,9 +20,9 @@ from disagg.eval.logs import read_scalars
 
 ENV_STEPS = "perf/env_steps"
 DEFAULT_TAGS = ("success/instant", "episode/return", "adr/level", "curriculum/gravity", "curriculum/demo_fraction",
-                "curriculum/goal_scale")
+                "curriculum/goal_scale", "curriculum/carry_assist")
 """The panels `disagg plot` draws when --tags is not given (those no run logged are left out)."""
-QUIET_TAGS = ("curriculum/gravity", "curriculum/demo_fraction", "curriculum/goal_scale")
+QUIET_TAGS = ("curriculum/gravity", "curriculum/demo_fraction", "curriculum/goal_scale", "curriculum/carry_assist")
 """Default panels only some runs log (a task curriculum's): left out without a note."""
 GRID_POINTS = 200
 """Points of the common env-step grid a group's runs are interpolated onto."""

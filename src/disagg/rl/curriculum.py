@@ -14,7 +14,9 @@ is logged as `curriculum/level` (k / K) and `curriculum/gravity` (the fraction o
 
 Either kind may also widen the reward's object-to-goal kernel (`--env.rewards.goal-scale-start`): its
 sharpness rises from that value to the paper's (15 /m at ADR level 0) at the last level, logged as
-`curriculum/goal_scale`.
+`curriculum/goal_scale`; and walk a lifted object's palm over the goal (`--env.carry-assist-gain`, the
+carry assist of `tasks/grasp/carry_assist.py`) with a gain that falls to none at the last level, logged as
+`curriculum/carry_assist`.
 """
 
 from __future__ import annotations
@@ -86,13 +88,16 @@ class Curriculum:
     return self.controller.update(success_rate, resets)
 
   def stats(self, gravity_start: float | None, demo_start_fraction: float | None = None,
-            goal_scale: tuple[float, float] | None = None) -> dict[str, float]:
+            goal_scale: tuple[float, float] | None = None, carry_assist_gain: float = 0.0) -> dict[str, float]:
     """The logged scalars: the level as k / K and, with the task's start value known, the fraction of g
     (`gravity`) or the share of resets from recorded states (`demo`); with `goal_scale` (the kernel's
-    sharpness at the first level, the paper's at ADR level 0), the sharpness now."""
+    sharpness at the first level, the paper's at ADR level 0), the sharpness now; with a carry assist (its
+    gain at the first level), its gain now."""
     if not self.active:
       return {}
     out = {"curriculum/level": self.controller.progress}
+    if carry_assist_gain > 0:
+      out["curriculum/carry_assist"] = 0.0 if self.finished else carry_assist_gain * (1.0 - self.controller.progress)
     if goal_scale is not None:
       start, paper = goal_scale
       out["curriculum/goal_scale"] = paper if self.finished else start + (paper - start) * self.controller.progress

@@ -371,7 +371,8 @@ class Learner:
       rewards = task.get("rewards") or {}
       goal_scale = ((rewards["goal_scale_start"], rewards["goal_scale"])
                     if rewards.get("goal_scale_start") is not None else None)
-      out |= curriculum.stats(task.get("gravity_start"), task.get("demo_start_fraction"), goal_scale)
+      out |= curriculum.stats(task.get("gravity_start"), task.get("demo_start_fraction"), goal_scale,
+                              task.get("carry_assist_gain") or 0.0)
       if not was_finished:
         return out | self._adr_stats()
     if self.cfg.adr.enabled and self.adr.update(success, resets):

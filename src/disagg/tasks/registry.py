@@ -53,7 +53,8 @@ def make_env(name: str, num_envs: int, device: str = "cpu", cfg: GraspTaskCfg | 
                     num_objects=num_objects, env_offset=env_offset, task=adr,
                     cpu_graph=cfg.cpu_graph and cfg.backend == "warp",
                     gravity_start=cfg.gravity_start, demo_starts=cfg.demo_starts,
-                    demo_start_fraction=cfg.demo_start_fraction, rewards=cfg.rewards)
+                    demo_start_fraction=cfg.demo_start_fraction, rewards=cfg.rewards,
+                    carry_assist=(cfg.carry_assist_gain, cfg.carry_assist_height, cfg.table.top))
 
 
 def _rsl_rl_cfg(name: str):

@@ -19,6 +19,7 @@ import torch
 from mjlab.envs import ManagerBasedRlEnv
 
 from disagg.tasks.grasp import mdp
+from disagg.tasks.grasp.carry_assist import CarryAssist
 from disagg.tasks.grasp.demo_starts import DemoStarts, write_state
 from disagg.tasks.grasp.env_cfg import SUCCESS_TERM, GraspTaskCfg, RewardsCfg, apply_adr, curriculum_goal_scale
 from disagg.tasks.grasp.sim_settings import enable_cpu_graph
@@ -31,7 +32,8 @@ class GraspEnv(ManagerBasedRlEnv):
   def __init__(self, cfg, device: str, goal: tuple[float, float, float], success_threshold: float,
                num_objects: int, env_offset: int = 0, task: GraspTaskCfg | None = None, cpu_graph: bool = True,
                gravity_start: float = 0.0, demo_starts: str | None = None, demo_start_fraction: float = 0.5,
-               rewards: RewardsCfg | None = None, **kwargs) -> None:
+               rewards: RewardsCfg | None = None, carry_assist: tuple[float, float, float] = (0.0, 0.0, 0.0),
+               **kwargs) -> None:
     """`task`: the config the env was built from, when its randomization may be widened by ADR (None:
     built without randomization, e.g. for play; `set_adr_level` then changes nothing). `cpu_graph`: on CPU,
     replay the physics and rendering as captured Warp graphs (`sim_settings.enable_cpu_graph`).
@@ -39,7 +41,9 @@ class GraspEnv(ManagerBasedRlEnv):
     `demo_starts`: a file of recorded start states; with one, `set_curriculum_level` is the demo-start
     curriculum's (`demo_start_fraction` of the resets start from it at level 0, none at the last level) and
     the gravity curriculum's is not. `rewards`: the reward config the env was built with, whose
-    `goal_scale_start` (if set) the curriculum's level sharpens to the paper's object-to-goal kernel."""
+    `goal_scale_start` (if set) the curriculum's level sharpens to the paper's object-to-goal kernel.
+    `carry_assist`: (gain at level 0 [1/s], engage height [m], table top [m]) of the carry assist
+    (`carry_assist.py`), whose gain the curriculum's level lowers to none at the last level (gain 0: none)."""
     self._goal = goal
     self._task = task
     self.env_offset = env_offset
@@ -55,6 +59,8 @@ class GraspEnv(ManagerBasedRlEnv):
     self._demo_rng = torch.Generator().manual_seed((cfg.seed or 0) + env_offset)  # only drawn while > 0
     self._rewards = rewards
     self._curriculum_level: tuple[int, int] | None = None  # (level, increments) set last
+    self._assist_gain, self._assist_height, self._table_top = carry_assist
+    self._assist: CarryAssist | None = None  # while a curriculum level below the last has one
     self.goal_scale: float | None = None
     """The object-to-goal sharpness a task curriculum set last (None: never set; the built one, the paper's)."""
     self._success_threshold = success_threshold
@@ -98,12 +104,14 @@ class GraspEnv(ManagerBasedRlEnv):
     gravity_start) level / increments of g from the next step (all of it at the last level). Demo starts
     (an env built with `demo_starts`): demo_start_fraction (1 - level / increments) of the resets from then
     on start from a recorded state (none at the last level). Either kind, with the rewards'
-    `goal_scale_start`: the object-to-goal kernel's sharpness rises from it to the paper's at the last level."""
+    `goal_scale_start`: the object-to-goal kernel's sharpness rises from it to the paper's at the last level;
+    with a carry assist, its gain falls from `carry_assist`'s to none at the last level."""
     if increments < 1 or not 0 <= level <= increments:
       raise ValueError(f"curriculum level {level} of {increments} increments: must satisfy 0 <= level <= "
                        f"increments, increments >= 1")
     self._curriculum_level = (level, increments)
     self._set_goal_scale(level, increments)
+    self._set_carry_assist(level, increments)
     if self._demo_path is not None:
       self._set_demo_level(level, increments)
       return
@@ -127,6 +135,27 @@ class GraspEnv(ManagerBasedRlEnv):
     if changed:
       print(f"[disagg] envs {self.env_offset}..{self.env_offset + self.num_envs - 1}: curriculum level {level}/"
             f"{increments}, object-to-goal sharpness {scale:.2f} /m", file=sys.stderr, flush=True)
+
+  def _set_carry_assist(self, level: int, increments: int) -> None:
+    """The carry assist's gain at this level: `carry_assist`'s (1 - level / increments), none at the last."""
+    if self._assist_gain == 0:
+      return
+    gain = 0.0 if level == increments else self._assist_gain * (1.0 - level / increments)
+    before = 0.0 if self._assist is None else self._assist.gain
+    if gain == 0:
+      self._assist = None
+    elif self._assist is None:
+      term = self.action_manager.get_term(mdp.ACTION_TERM)
+      palm = getattr(term.cfg, "palm", None)
+      if palm is None:
+        raise ValueError(f"--env.carry-assist-gain {self._assist_gain}: needs the palm actions (--action palm), "
+                         f"not {type(term).__name__}")
+      self._assist = CarryAssist(self.num_envs, palm.pos_lo, palm.pos_hi, gain, self.device)
+    else:
+      self._assist.gain = gain
+    if gain != before:
+      print(f"[disagg] envs {self.env_offset}..{self.env_offset + self.num_envs - 1}: curriculum level {level}/"
+            f"{increments}, carry assist {gain:.3g} /s", file=sys.stderr, flush=True)
 
   def _set_demo_level(self, level: int, increments: int) -> None:
     if self._demo is None:
@@ -178,8 +207,15 @@ class GraspEnv(ManagerBasedRlEnv):
     return out
 
   def step(self, action: torch.Tensor):
+    assist = self._assist
+    if assist is not None:  # the policy's action, its palm walked toward the goal (the env's own dynamics)
+      action = assist(action)
     obs, reward, terminated, truncated, extras = super().step(action)
     done = terminated | truncated
+    if assist is not None:
+      pos = mdp.object_pos(self)
+      assist.advance(self.step_dt, mdp.goal_pos(self, self._goal) - pos, done)
+      assist.engage(~done & (pos[:, 2] - self._table_top >= self._assist_height))
     self._episode_return += reward
     held = done & self._final_held
     extras["reward_terms"] = {name: self.reward_manager._step_reward[:, i] * self.step_dt_scale

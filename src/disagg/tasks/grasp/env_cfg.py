@@ -183,6 +183,12 @@ class GraspTaskCfg:
   demo_start_fraction: float = 0.5
   """Share of resets that start from --env.demo-starts at the demo curriculum's first level (it falls to 0,
   the paper's task, at the last)."""
+  carry_assist_gain: float = 0.0
+  """Gain [1/s] of the carry assist at a task curriculum's first level (`tasks/grasp/carry_assist.py`: a shift
+  of the palm's x, y actions that walks a lifted object over the goal), falling linearly to none, the paper's
+  task, at the last level; 0: no assist."""
+  carry_assist_height: float = 0.15
+  """Height of the object's centre above the table top [m] from which the carry assist walks the palm."""
   cpu_graph: bool = True
   """On CPU, replay MuJoCo Warp's step, forward, reset and render as captured Warp graphs: the same
   physics, bitwise, without Python launching each kernel."""
@@ -205,6 +211,10 @@ class GraspTaskCfg:
       raise ValueError(f"--env.gravity-start {self.gravity_start}: must lie in [0, 1] (a fraction of g)")
     if not 0.0 < self.demo_start_fraction <= 1.0:
       raise ValueError(f"--env.demo-start-fraction {self.demo_start_fraction}: must lie in (0, 1] (a share of resets)")
+    if self.carry_assist_gain < 0:
+      raise ValueError(f"--env.carry-assist-gain {self.carry_assist_gain}: must be >= 0 (0: no assist)")
+    if not self.carry_assist_height > 0:
+      raise ValueError(f"--env.carry-assist-height {self.carry_assist_height}: must be > 0 (m above the table top)")
     if self.backend not in BACKENDS:
       raise ValueError(f"--env.backend {self.backend!r}: must be one of {', '.join(BACKENDS)}")
     if self.backend_threads < 0:
