@@ -222,6 +222,8 @@ def measure(args: argparse.Namespace) -> dict:
   else:  # the critic's task, when it reads one
     task = check_view_cfg(cfg, args.critic, "grasp_stages", flag="--critic")
   task.object_contact_sensor = True  # unobserved: the policy sees what it was trained on
+  # the paper's task: --demo-starts sets a curriculum level only for its starts, not a run's other terms
+  task.rewards.goal_scale_start, task.carry_assist_gain = None, 0.0
   env, _ = build_view_env(cfg, task, play=False)
   env.set_adr_progress(adr_progress(args.adr, None))
   if args.demo_starts is not None:
