@@ -58,7 +58,7 @@ def test_the_recorder_keeps_closing_closed_and_lifted_states_of_successful_grasp
 
 
 def _env(demo_file, fraction: float | None, seed: int = 0, goal_scale_start: float | None = None,
-         gravity_start: float = 0.0, carry_assist: tuple[float, float] = (0.0, 0.15)):
+         gravity_start: float = 0.0, carry_assist: tuple[float, float] = (0.0, 0.25)):
   """A State env of 4 worlds, the cuboid, DR on, 0.5 s episodes (real resets within a test's steps)."""
   from disagg.tasks import make_env, task_cfg
 

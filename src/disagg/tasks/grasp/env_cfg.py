@@ -187,8 +187,10 @@ class GraspTaskCfg:
   """Gain [1/s] of the carry assist at a task curriculum's first level (`tasks/grasp/carry_assist.py`: a shift
   of the palm's x, y actions that walks a lifted object over the goal), falling linearly to none, the paper's
   task, at the last level; 0: no assist."""
-  carry_assist_height: float = 0.15
-  """Height of the object's centre above the table top [m] from which the carry assist walks the palm."""
+  carry_assist_height: float = 0.25
+  """Height of the object's centre above the table top [m] from which the carry assist walks the palm (the
+  cuboid rests at 0.045: from 0.15 the example policy's grasp, still closing, dropped it on the way in every
+  episode; from 0.2 or 0.25 it held it to the goal in every one)."""
   cpu_graph: bool = True
   """On CPU, replay MuJoCo Warp's step, forward, reset and render as captured Warp graphs: the same
   physics, bitwise, without Python launching each kernel."""
