@@ -223,6 +223,8 @@ def test_the_carry_assist_walks_only_lifted_worlds_palms_toward_the_goal_clipped
   big = action.clone()
   big[:, 0] = -0.8
   assert (assist(big)[:, 0] >= -1.0).all()  # clipped to the box
+  big[:, 0] = 1.4  # beyond the box: an engaged world's is clipped before its shift, the others' passed as given
+  torch.testing.assert_close(assist(big)[:, 0], torch.tensor([1.0 - 0.6, 1.4, 1.4]))
 
 
 def test_the_carry_assist_runs_on_the_palm_actions_and_says_so(stages):

@@ -30,9 +30,12 @@ class CarryAssist:
     self.engaged |= worlds
 
   def __call__(self, action: torch.Tensor) -> torch.Tensor:
-    """The action [N, A] with its palm's x and y (dims 0, 1) shifted by the engaged worlds' offsets."""
+    """The action [N, A] with its palm's x and y (dims 0, 1) shifted by the engaged worlds' offsets (clipped
+    into the box first); the other worlds' actions exactly as given (what the policy observes as its last
+    action stays its own)."""
+    shifted = (action[:, :PALM_POSITION_DIMS].clamp(-1.0, 1.0) + self.offset).clamp(-1.0, 1.0)
     out = action.clone()
-    out[:, :PALM_POSITION_DIMS] = (action[:, :PALM_POSITION_DIMS].clamp(-1.0, 1.0) + self.offset).clamp(-1.0, 1.0)
+    out[:, :PALM_POSITION_DIMS] = torch.where(self.engaged.unsqueeze(1), shifted, action[:, :PALM_POSITION_DIMS])
     return out
 
   def advance(self, dt: float, to_goal: torch.Tensor, done: torch.Tensor) -> None:
