@@ -317,8 +317,9 @@ def measure(args: argparse.Namespace) -> dict:
     touching += pressing.float()
     reached["lift"] |= now & (step >= settle_steps) & (lift >= args.lift_m)
     if assist is not None:
-      assist.advance(env.step_dt, mdp.goal_pos(env, goal) - mdp.object_pos(env), batch.done)
-      assist.engage(now & (step >= settle_steps) & (lift >= args.carry_after_m))
+      carried = now & (step >= settle_steps) & (lift >= args.carry_after_m)
+      assist.advance(env.step_dt, mdp.goal_pos(env, goal) - mdp.object_pos(env), batch.done | ~carried)
+      assist.engage(carried)
     reached["carry"] |= now & (d_goal <= args.carry_m)
     reached["success"] |= live & batch.success  # the step's own flag, before any reset
     phase = torch.where(d_goal <= args.carry_m, 3, torch.where((step >= settle_steps) & (lift >= args.lift_m), 2,

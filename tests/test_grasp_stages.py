@@ -199,7 +199,7 @@ def test_critic_is_refused_when_it_is_not_a_training_checkpoint(stages, tmp_path
     stages.measure(stages.parse_args(["--actions", "oracle", "--critic", str(bad), "--num-envs", "1"]))
 
 
-def test_the_carry_assist_walks_only_lifted_worlds_palms_toward_the_goal_clipped_and_lets_go(stages):
+def test_the_carry_assist_walks_only_lifted_worlds_palms_toward_the_goal_clipped_and_lets_go_of_dropped_ones(stages):
   from disagg.tasks.grasp.actions import PalmActionCfg
 
   palm = PalmActionCfg()  # x box 0.25..0.75: 0.25 m per action unit
@@ -225,6 +225,8 @@ def test_the_carry_assist_walks_only_lifted_worlds_palms_toward_the_goal_clipped
   assert (assist(big)[:, 0] >= -1.0).all()  # clipped to the box
   big[:, 0] = 1.4  # beyond the box: an engaged world's is clipped before its shift, the others' passed as given
   torch.testing.assert_close(assist(big)[:, 0], torch.tensor([1.0 - 0.6, 1.4, 1.4]))
+  assist.advance(0.25, to_goal, torch.tensor([True, False, False]))  # world 0's object fell back: it lets go
+  assert not assist.engaged.any() and torch.equal(assist(action), action)
 
 
 def test_the_carry_assist_runs_on_the_palm_actions_and_says_so(stages):

@@ -2,7 +2,9 @@
 
 Once a world's object is lifted, the shift integrates the object's horizontal offset from the goal
 (d shift / dt = gain (goal - object) / the palm box's half-extent, in action units) and is added to the
-policy's palm x and y actions, clipped to the box; the height, orientation and fingers stay the policy's. A
+policy's palm x and y actions, clipped to the box; the height, orientation and fingers stay the policy's.
+When the object falls back below where the assist engages (or the episode ends) it lets go, so that a
+dropped object is grasped again with the policy's own palm. A
 probe in `benchmarks/grasp_stages.py --carry-assist` (does a policy's own grasp hold the object on the way?),
 and, with a gain that falls to 0, the carry-assist curriculum (`--env.carry-assist-gain`): the policy's own
 grasp carried to the goal at first, its own palm alone at the paper's task.
@@ -38,11 +40,12 @@ class CarryAssist:
     out[:, :PALM_POSITION_DIMS] = torch.where(self.engaged.unsqueeze(1), shifted, action[:, :PALM_POSITION_DIMS])
     return out
 
-  def advance(self, dt: float, to_goal: torch.Tensor, done: torch.Tensor) -> None:
-    """One step of `dt` s with the objects `to_goal` [N, 3] (goal - object, m) from the goal; worlds whose
-    episode ended (`done` [N]) let go."""
+  def advance(self, dt: float, to_goal: torch.Tensor, release: torch.Tensor) -> None:
+    """One step of `dt` s with the objects `to_goal` [N, 3] (goal - object, m) from the goal; worlds in
+    `release` [N] (the episode ended, or the object fell back below where the assist engages) let go, so a
+    dropped object is grasped again with the policy's own palm."""
     step = self.gain * dt * to_goal / self.half
     step[:, 2] = 0.0  # the lift is the policy's
-    self.offset = torch.where((self.engaged & ~done).unsqueeze(1), (self.offset + step).clamp(-2.0, 2.0),
+    self.offset = torch.where((self.engaged & ~release).unsqueeze(1), (self.offset + step).clamp(-2.0, 2.0),
                               torch.zeros_like(self.offset))
-    self.engaged &= ~done
+    self.engaged &= ~release

@@ -214,8 +214,9 @@ class GraspEnv(ManagerBasedRlEnv):
     done = terminated | truncated
     if assist is not None:
       pos = mdp.object_pos(self)
-      assist.advance(self.step_dt, mdp.goal_pos(self, self._goal) - pos, done)
-      assist.engage(~done & (pos[:, 2] - self._table_top >= self._assist_height))
+      lifted = pos[:, 2] - self._table_top >= self._assist_height
+      assist.advance(self.step_dt, mdp.goal_pos(self, self._goal) - pos, done | ~lifted)
+      assist.engage(~done & lifted)
     self._episode_return += reward
     held = done & self._final_held
     extras["reward_terms"] = {name: self.reward_manager._step_reward[:, i] * self.step_dt_scale
