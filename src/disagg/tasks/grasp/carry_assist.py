@@ -16,6 +16,8 @@ import torch
 
 PALM_POSITION_DIMS = 3
 """The palm actions' first dims: the palm position x, y, z (the shift touches x and y)."""
+MAX_SHIFT = 2.0
+"""Largest shift in action units: the palm box's whole width, from either edge to the other."""
 
 
 class CarryAssist:
@@ -46,6 +48,6 @@ class CarryAssist:
     dropped object is grasped again with the policy's own palm."""
     step = self.gain * dt * to_goal / self.half
     step[:, 2] = 0.0  # the lift is the policy's
-    self.offset = torch.where((self.engaged & ~release).unsqueeze(1), (self.offset + step).clamp(-2.0, 2.0),
+    self.offset = torch.where((self.engaged & ~release).unsqueeze(1), (self.offset + step).clamp(-MAX_SHIFT, MAX_SHIFT),
                               torch.zeros_like(self.offset))
     self.engaged &= ~release
