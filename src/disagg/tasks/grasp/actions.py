@@ -202,6 +202,12 @@ class PalmSynergyAction(DifferentialIKAction):
     return self._desired_pos, self._desired_quat
 
   @property
+  def frame_position(self) -> torch.Tensor:
+    """[N, 3] the palm frame's position (world frame) as the robot stands now: where the IK takes the tracked
+    pose from."""
+    return self._get_frame_pose()[0]
+
+  @property
   def finger_targets(self) -> torch.Tensor:
     """[N, 16] the rate-limited finger joint targets, `HAND_JOINTS` order."""
     return self._finger_targets
