@@ -18,3 +18,17 @@ def test_the_example_policy_lifts_the_cuboid_from_the_table(stages):
   r = stages.measure(args)
   assert r["reach"] == r["contact"] == r["lift"] == 1.0, r
   assert r["highest_lift_m"] > 0.2, r  # held well above the table, not nudged
+
+
+def test_the_example_policy_carries_the_cuboid_to_a_held_success_under_randomization(tmp_path):
+  """`disagg eval` at ADR progress 0.1 on classic MuJoCo (where its carry was taught): 16 randomized episodes,
+  at least one held success (measured: 22 of 64, docs/benchmarks.md "The carry correction"; none of 16 would
+  come at that rate once in about 800 runs)."""
+  from disagg.config import EvalCfg
+  from disagg.eval.evaluate import run_eval
+
+  cfg = EvalCfg(checkpoint=POLICY, num_envs=16, episodes=16, adr="0.1", device="cpu", out=tmp_path)
+  cfg.env.backend = "mujoco"
+  r = run_eval(cfg)
+  assert r["curriculum"] == "none" and r["backend"] == "mujoco" and r["episodes"] == 16, r
+  assert r["episode_success_rate"] > 0, r
