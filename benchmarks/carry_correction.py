@@ -19,7 +19,7 @@ Writes --out/round_K.pt (the checkpoint after K fits: the input's contents, its 
 rounds' table under "carry_correction"), --out/last.pt (after the last) and --out/rounds.md, a table; `disagg
 eval --checkpoint OUT/last.pt` judges it on the paper's task:
 
-  python benchmarks/carry_correction.py --checkpoint examples/policies/grasp_state_cpu.pt --out out/carry_correction
+  python benchmarks/carry_correction.py --checkpoint out/grasp_learning/run/last.pt --out out/carry_correction
   disagg eval --checkpoint out/carry_correction/last.pt --num-envs 64 --episodes 64 --adr 0 --device cpu
 """
 
@@ -230,7 +230,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--checkpoint", type=Path, required=True, help="a State policy with the palm actions")
   parser.add_argument("--out", type=Path, default=Path("out/carry_correction"), help="folder for the checkpoints")
-  parser.add_argument("--rounds", type=int, default=2, help="fits (each after a rollout; one more rollout ends)")
+  parser.add_argument("--rounds", type=int, default=1, help="fits (each after a rollout; one more rollout ends)")
   parser.add_argument("--num-envs", type=int, default=32, help="worlds per rollout, one episode length each")
   parser.add_argument("--expert-share", type=_share, nargs="+", default=[1.0, 0.5, 0.25],
                       help="share of the worlds the expert drives in rollouts 0, 1, ... (0 after the list)")
@@ -238,7 +238,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
   parser.add_argument("--noise-scale", type=float, default=0.5, help="their noise: the policy's own std times this")
   parser.add_argument("--gain", type=float, default=0.2,
                       help="the expert's horizontal gain: tracked palm + gain x (goal - object) per step")
-  parser.add_argument("--lift-m", type=float, default=0.15, help="the expert carries above this lift [m]")
+  parser.add_argument("--lift-m", type=float, default=0.25, help="the expert carries above this lift [m]")
   parser.add_argument("--anchor-weight", type=float, default=1.0,
                       help="weight of the steps before the lift (labelled with the policy's own action) in the fit")
   parser.add_argument("--fit-steps", type=int, default=1500, help="Adam steps per fit")

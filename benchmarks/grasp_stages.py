@@ -53,7 +53,7 @@ the palm box's action units, clipped to the box; the height stays the policy's):
 fingers and lift with its palm walked over the goal, which says whether the grasp it learned would hold the
 object on the way, i.e. whether only the palm's horizontal command stands between its lift and a success:
 
-  python benchmarks/grasp_stages.py --checkpoint examples/policies/grasp_state_cpu.pt --num-envs 16 --carry-assist
+  python benchmarks/grasp_stages.py --checkpoint out/grasp_learning/run/last.pt --num-envs 16 --carry-assist
 
 `--demo-starts FILE` starts every episode from the file's recorded states (benchmarks/record_demo_starts.py;
 `--demo-stage` picks one stage of them: descending, closing, closed or lifted) instead of the task's reset,
