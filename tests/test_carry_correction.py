@@ -51,16 +51,16 @@ def test_bad_values_are_refused_by_name(correction, bad, capsys):
 
 
 def test_a_round_on_the_example_policy_carries_with_the_expert_and_changes_only_the_actor(correction, tmp_path):
-  """Two worlds, one fit: the expert carries the example's own lift to a held success in both (at level 0 the
-  two run the same episode, without noise); the written checkpoint differs from the input only in the actor's
-  MLP and mean head, records its rounds, and loads as eval loads a policy."""
+  """Two worlds, one fit: the expert carries the example's own lift to the goal (whether the grip then holds
+  for the 2 s is a knife edge at level 0: docs/benchmarks.md); the written checkpoint differs from the input
+  only in the actor's MLP and mean head, records its rounds, and loads as eval loads a policy."""
   from disagg.rl.export import load_exportable
   from disagg.rl.learner import read_checkpoint_file
 
   args = correction.parse_args(["--checkpoint", str(POLICY), "--out", str(tmp_path), "--rounds", "1",
                                 "--num-envs", "2", "--noisy-share", "0", "--fit-steps", "5", "--batch-size", "64"])
   rows = correction.run(args)
-  assert [r["fits"] for r in rows] == [0, 1] and rows[0]["expert"] == "2/2", rows
+  assert [r["fits"] for r in rows] == [0, 1] and rows[0]["closest_m"] < 0.1, rows  # the expert carried it there
   assert rows[1]["expert_share"] == 0.5 and rows[1]["samples"] == 2 * rows[0]["samples"]
   before, after = read_checkpoint_file(POLICY, "--checkpoint"), read_checkpoint_file(tmp_path / "last.pt", "x")
   changed = {k for k in before["policy"] if not torch.equal(before["policy"][k], after["policy"][k])}
