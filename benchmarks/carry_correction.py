@@ -29,7 +29,6 @@ import argparse
 import copy
 import datetime
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -37,19 +36,12 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from disagg.provenance import commit
+
 SETTLE_S = 1.0
 """The object's resting height is its lowest in an episode's first second (it is dropped onto the table)."""
 FITTED = ("actor_mlp.", "mu.")
 """The parameters the correction fits: the actor's MLP and mean head (not its normalizers, log-std or critic)."""
-
-
-def commit() -> str | None:
-  """The checkout's commit, when run from a git checkout."""
-  try:
-    return subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True,
-                          check=True).stdout.strip()
-  except (OSError, subprocess.CalledProcessError):
-    return None
 
 
 def edge_aware_mse(mean: torch.Tensor, label: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:

@@ -24,18 +24,9 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import subprocess
 from pathlib import Path
 
-
-
-def commit() -> str | None:
-  """The checkout's commit, when run from a git checkout."""
-  try:
-    return subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True,
-                          check=True).stdout.strip()
-  except (OSError, subprocess.CalledProcessError):
-    return None
+from disagg.provenance import commit
 
 
 def record(args: argparse.Namespace):

@@ -81,7 +81,7 @@ class _FakeEnv:
     self.obj = NS(data=NS(root_link_pos_w=torch.tensor([[0.7, 0.1, 0.30]])))
     palm = torch.tensor([[0.7, 0.1, 0.40]])
     term = NS(cfg=NS(palm=NS(pos_lo=tuple(LO.tolist()), pos_hi=tuple(HI.tolist()))), action_dim=11,
-              tracking_state=lambda: (palm, None, None), frame_position=palm)
+              tracked_pose=(palm, None), frame_position=palm)
     self.action_manager = NS(get_term=lambda name: term)
     self.scene = type("Scene", (dict,), {"env_origins": torch.zeros(1, 3)})(object=self.obj)
 

@@ -48,6 +48,6 @@ class CarryAssist:
     dropped object is grasped again with the policy's own palm."""
     step = self.gain * dt * to_goal / self.half
     step[:, 2] = 0.0  # the lift is the policy's
-    self.offset = torch.where((self.engaged & ~release).unsqueeze(1), (self.offset + step).clamp(-MAX_SHIFT, MAX_SHIFT),
-                              torch.zeros_like(self.offset))
+    kept = (self.offset + step).clamp(-MAX_SHIFT, MAX_SHIFT)
+    self.offset = torch.where((self.engaged & ~release).unsqueeze(1), kept, torch.zeros_like(self.offset))
     self.engaged &= ~release

@@ -67,7 +67,7 @@ class CarryExpert:
     self.grip = torch.where(first.unsqueeze(1), mean[:, PALM_POSITION_DIMS:].clamp(-1.0, 1.0), self.grip)
     self.lifted = lifted
     origins = self.env.scene.env_origins
-    tracked = self.term.tracking_state()[0] - origins
+    tracked = self.term.tracked_pose[0] - origins  # a just-reset world's is stale, but it is not lifted
     palm = self.term.frame_position - origins
     to_goal = mdp.goal_pos(self.env, self.goal) - obj
     return carry_label(mean, lifted, self.grip, tracked, palm, to_goal, self.lo, self.hi, self.gain)
