@@ -71,6 +71,18 @@ def test_a_round_on_the_example_policy_carries_with_the_expert_and_changes_only_
   assert item.model.actor_groups == ("proprio", "object") and item.spec.action_dim == 11
 
 
+def test_on_mujoco_warp_the_expert_carries_the_example_policys_lift_to_the_goal(correction, tmp_path):
+  """--backend warp, the path the example policy's second fit ran: one rollout (no fit) on MuJoCo Warp with the
+  expert driving both worlds brings the object within 0.1 m of the goal (the 2 s hold after it is a knife edge
+  at level 0) and writes a checkpoint. The example policy carries by itself too, so this shows the Warp path
+  runs and the expert's carry is sound there; the expert's own logic is the fake env's test below."""
+  args = correction.parse_args(["--checkpoint", str(POLICY), "--out", str(tmp_path), "--rounds", "0",
+                                "--num-envs", "2", "--noisy-share", "0", "--backend", "warp"])
+  rows = correction.run(args)
+  assert len(rows) == 1 and rows[0]["expert"].endswith("/2") and rows[0]["closest_m"] < 0.1, rows
+  assert (tmp_path / "last.pt").exists() and not (tmp_path / "round_1.pt").exists()
+
+
 class _FakeEnv:
   """What the carry expert reads of an env: one world, its object's height set by the test."""
 
