@@ -86,7 +86,8 @@ def load_actor(path: Path, spec):
   have = [(o.name, tuple(o.shape), o.dtype) for o in spec.obs]
   if not set(wanted) <= set(have) or item.spec.action_dim != spec.action_dim:
     raise ValueError(f"--checkpoint {path}: trained on observations {wanted} with {item.spec.action_dim} actions; "
-                     f"this task has {have} with {spec.action_dim} (another task, resolution or action space)")
+                     f"this task has {have} with {spec.action_dim} (another task, resolution, action space or "
+                     "--env.objects.num-objects: the object observation holds a one-hot of the object set)")
   return item
 
 
