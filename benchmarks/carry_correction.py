@@ -16,8 +16,9 @@ world) of the expert-driven worlds, of the policy's own worlds without and with 
 and closest object-to-goal distance, and the fit's loss; the last rollout measures the last fit.
 
 Writes --out/round_K.pt (the checkpoint after K fits: the input's contents, its actor replaced, with the
-rounds' table under "carry_correction"), --out/last.pt (after the last) and --out/rounds.md, a table; `disagg
-eval --checkpoint OUT/last.pt` judges it on the paper's task:
+rounds' table under "carry_correction" and the input's own earlier corrections under its "previous"),
+--out/last.pt (after the last) and --out/rounds.md, a table; `disagg eval --checkpoint OUT/last.pt` judges it
+on the paper's task:
 
   python benchmarks/carry_correction.py --checkpoint out/grasp_learning/run/last.pt --out out/carry_correction
   disagg eval --checkpoint out/carry_correction/last.pt --num-envs 64 --episodes 64 --adr 0 --device cpu
@@ -132,8 +133,18 @@ def corrected(state: dict, student, rows: list[dict], args: argparse.Namespace) 
   out["policy"] = {k: (weights[k].detach().clone() if k.startswith(FITTED) else v) for k, v in state["policy"].items()}
   out["carry_correction"] = {"source": str(args.checkpoint), "rounds": rows, "command": " ".join(sys.argv),
                              "date": datetime.date.today().isoformat(), "commit": commit(),
-                             "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}}
+                             "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                             "previous": earlier_corrections(state)}
   return out
+
+
+def earlier_corrections(state: dict) -> list[dict]:
+  """The corrections an input checkpoint already went through, oldest first (a correction of a corrected file
+  keeps its history)."""
+  if "carry_correction" not in state:
+    return []
+  last = dict(state["carry_correction"])
+  return [*last.pop("previous", []), last]
 
 
 def table(rows: list[dict]) -> str:

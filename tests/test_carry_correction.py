@@ -66,6 +66,9 @@ def test_a_round_on_the_example_policy_carries_with_the_expert_and_changes_only_
   changed = {k for k in before["policy"] if not torch.equal(before["policy"][k], after["policy"][k])}
   assert changed and all(k.startswith(correction.FITTED) for k in changed), changed
   assert after["carry_correction"]["rounds"] == rows and (tmp_path / "round_1.pt").exists()
+  history = after["carry_correction"]["previous"]  # the example's own corrections (classic, Warp), then none more
+  assert [h["settings"]["backend"] for h in history] == ["mujoco", "warp"], history
+  assert history[-1]["rounds"] == before["carry_correction"]["rounds"] and "previous" not in history[-1]
   assert "| 1 | 1 |" in (tmp_path / "rounds.md").read_text()
   item = load_exportable(tmp_path / "last.pt")  # what eval's loader reads
   assert item.model.actor_groups == ("proprio", "object") and item.spec.action_dim == 11
