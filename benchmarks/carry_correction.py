@@ -64,10 +64,11 @@ def fit(student, data: dict[str, torch.Tensor], labels: torch.Tensor, weights: t
   from disagg.rl.export import zero_state
 
   student.train()
-  state, starts = zero_state(student, batch, labels.device), torch.zeros(batch, dtype=torch.bool)
+  device = labels.device
+  state, starts = zero_state(student, batch, device), torch.zeros(batch, dtype=torch.bool, device=device)
   loss = torch.zeros(())
   for _ in range(steps):
-    idx = torch.randint(0, labels.shape[0], (batch,), generator=generator)
+    idx = torch.randint(0, labels.shape[0], (batch,), generator=generator, device=device)
     mean = student.deploy_step({g: x[idx] for g, x in data.items()}, state, starts)[0]
     loss = edge_aware_mse(mean, labels[idx], weights[idx])
     optimizer.zero_grad()
@@ -123,6 +124,7 @@ def rollout(envs, env, student, teacher, expert, drive: torch.Tensor, noisy: tor
 
 
 def counts(mask: torch.Tensor, success: torch.Tensor) -> str:
+  """'successes/worlds' among the worlds of `mask` [N]."""
   return f"{int((success & mask).sum())}/{int(mask.sum())}"
 
 
